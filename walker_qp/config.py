@@ -1,0 +1,321 @@
+"""Typed configuration: one home per parameter, with its unit and thesis source.
+
+Every field is declared with :func:`param`, which records the unit, the thesis
+equation or section the default comes from, and the admissible range.  A TOML
+file (``--config walker.toml``) mirrors the nesting of :class:`WalkerConfig`::
+
+    [admittance]
+    mass_kg = 60.0
+
+Unknown tables or keys and out-of-range values raise :class:`ConfigError`
+naming the offending key, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from walker_qp.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def param(
+    default: Any,
+    unit: str,
+    source: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    choices: tuple[str, ...] | None = None,
+) -> Any:
+    """Declare a config field with its unit, thesis source and admissible range.
+
+    Parameters
+    ----------
+    default
+        Default value (the thesis value where the thesis gives one).
+    unit
+        SI unit, ``"-"`` for dimensionless.
+    source
+        Thesis equation/section or the reason for the default.
+    lo, hi
+        Inclusive bounds (``lo`` exclusive when ``lo_open``).
+    choices
+        Admissible strings for a string parameter.
+    """
+    return field(
+        default=default,
+        metadata={
+            "unit": unit,
+            "source": source,
+            "lo": lo,
+            "hi": hi,
+            "lo_open": lo_open,
+            "choices": choices,
+        },
+    )
+
+
+@dataclass(frozen=True)
+class GeometryConfig:
+    """Platform and ASOC geometry (thesis ch. 4, fig 4.2-4.4)."""
+
+    caster_offset_s_m: float = param(0.05, "m", "ASOC offset S, eq 4.1 (plausible value)", lo=0.0, hi=1.0, lo_open=True)
+    wheel_separation_d_m: float = param(0.18, "m", "ASOC wheel track D, eq 4.1 (plausible value)", lo=0.0, hi=2.0, lo_open=True)
+    asoc_distance_l_m: float = param(0.30, "m", "l', platform centre to ASOC pivot, eq 4.6", lo=0.0, hi=3.0, lo_open=True)
+    asoc_angle_theta_rad: float = param(math.pi / 2, "rad", "theta of eq 4.6 (pi/2: ASOCs left and right)", lo=-math.pi, hi=math.pi)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Velocity response of the platform, eq 5.3 with the values of eq 5.6."""
+
+    zeta: float = param(0.17, "-", "damping ratio, eq 5.5-5.6 (thesis rounds 0.176 to 0.17)", lo=0.0, hi=5.0, lo_open=True)
+    wn_rad_s: float = param(10.64, "rad/s", "natural frequency, eq 5.4-5.6", lo=0.0, hi=1000.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class AdmittanceConfig:
+    """Admittance law M0 dv/dt + b0 v = F per axis (ch. 5, eq 7.24-7.25)."""
+
+    mass_kg: float = param(60.0, "kg", "J = M0, section 5.4", lo=0.0, hi=10000.0, lo_open=True)
+    damping_ns_m: float = param(60.0, "N*s/m", "b = b0, section 5.4", lo=0.0, hi=100000.0, lo_open=True)
+    yaw_inertia_kgm2: float = param(6.0, "kg*m^2", "yaw admittance inertia (not in thesis; plausible)", lo=0.0, hi=1000.0, lo_open=True)
+    yaw_damping_nms_rad: float = param(6.0, "N*m*s/rad", "yaw admittance damping (not in thesis; plausible)", lo=0.0, hi=10000.0, lo_open=True)
+    min_gain_margin_db: float = param(6.0, "dB", "warn below this gain margin (section 5.4 asks for good margins)", lo=0.0, hi=100.0)
+    min_phase_margin_deg: float = param(20.0, "deg", "warn below this phase margin (section 5.4)", lo=0.0, hi=180.0)
+
+
+@dataclass(frozen=True)
+class InteractionConfig:
+    """Human-walker interaction spring-damper (section 5.2)."""
+
+    stiffness_n_m: float = param(150.0, "N/m", "K, fig 5.2 best-fit slope, section 5.2", lo=0.0, hi=100000.0, lo_open=True)
+    damping_ns_m: float = param(15.0, "N*s/m", "about K/10 (section 5.2, muscle studies); analysis of 5.4 uses 0", lo=0.0, hi=100000.0)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Triple-integrator Kalman filter per axis (eqs 6.1-6.9)."""
+
+    process_noise_q: float = param(0.1, "-", "Q_d = 0.1 I, eq 6.6", lo=0.0, hi=1e6, lo_open=True)
+    measurement_noise_r: float = param(0.01, "m^2", "R_d = 0.01, eq 6.7", lo=0.0, hi=1e6, lo_open=True)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Sensor accuracy and resolution (section 3.3)."""
+
+    encoder_accuracy_m: float = param(0.01, "m", "+-1 cm encoder accuracy, section 3.3", lo=0.0, hi=1.0)
+    encoder_resolution_m: float = param(1e-4, "m", "encoder count (plausible: 0.1 mm)", lo=0.0, hi=0.1, lo_open=True)
+    ft_force_accuracy_n: float = param(1.0, "N", "F/T force accuracy 1 N, section 3.3", lo=0.0, hi=100.0)
+    ft_torque_accuracy_nm: float = param(0.1, "N*m", "F/T torque accuracy 0.1 N*m, section 3.3", lo=0.0, hi=10.0)
+    max_force_n: float = param(500.0, "N", "F/T plausibility range; larger readings are faults", lo=0.0, hi=10000.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Hard limits enforced every cycle (section 7.2.1.1, DESIGN.md)."""
+
+    wheel_speed_max_mps: float = param(1.0, "m/s", "wheel-speed limit of the drives (plausible)", lo=0.0, hi=10.0, lo_open=True)
+    slip_force_max_n: float = param(80.0, "N", "wheels slip above 80 N, section 7.2.1.1", lo=0.0, hi=10000.0, lo_open=True)
+    polygon_sides: int = param(16, "-", "inscribed N-gon of the friction circle (DESIGN.md)", lo=3, hi=128)
+    anchor_force_fraction: float = param(0.9, "-", "spring force at which the tunnel anchor is dragged, as a fraction of the polygon apothem (keeps the QP feasible)", lo=0.0, hi=1.0, lo_open=True)
+    hard_row_tolerance: float = param(1e-6, "-", "a solution violating a hard row by more than this (relative) is rejected", lo=0.0, hi=1e-1, lo_open=True)
+
+
+@dataclass(frozen=True)
+class QPConfig:
+    """Per-cycle safety-filter QP (DESIGN.md 'The per-cycle QP')."""
+
+    weight_xy: float = param(1.0, "1/(m/s)^2", "W on forward/lateral tracking", lo=0.0, hi=1e6, lo_open=True)
+    weight_yaw: float = param(0.1, "1/(rad/s)^2", "W on yaw tracking", lo=0.0, hi=1e6, lo_open=True)
+    slack_weight_rho: float = param(1.0, "1/N^2", "rho on the tunnel slack", lo=0.0, hi=1e9, lo_open=True)
+    smoothing: float = param(0.0, "1/(m/s)^2", "optional ||u - u_prev||^2 weight", lo=0.0, hi=1e6)
+    solver: str = param("daqp", "-", "real-time backend, chosen by measurement (README)", choices=("daqp", "osqp", "cvxpy", "qpsolvers"))
+    solve_deadline_us: float = param(500.0, "us", "a solve slower than this is rejected (fallback)", lo=1.0, hi=1e6)
+    osqp_eps_abs: float = param(1e-7, "-", "OSQP absolute tolerance", lo=0.0, hi=1.0, lo_open=True)
+    osqp_eps_rel: float = param(1e-7, "-", "OSQP relative tolerance", lo=0.0, hi=1.0, lo_open=True)
+    osqp_polish: bool = param(True, "-", "OSQP solution polishing", choices=None)
+    osqp_max_iter: int = param(4000, "-", "OSQP iteration cap", lo=1, hi=1_000_000)
+
+
+@dataclass(frozen=True)
+class TunnelConfig:
+    """Force tunnel spring-damper (section 7.4, eqs 7.26-7.29) and its state machine."""
+
+    stiffness_n_m: float = param(600.0, "N/m", "K > 80 N / 0.15 m = 533 N/m, eq 7.9", lo=0.0, hi=1e6, lo_open=True)
+    damping_ns_m: float = param(900.0, "N*s/m", "b = 900 N*s/m, section 7.2.1.1", lo=0.0, hi=1e6)
+    rest_speed_mps: float = param(0.03, "m/s", "'at rest' threshold (response time, section 8.1)", lo=0.0, hi=1.0, lo_open=True)
+    hold_time_s: float = param(1.0, "s", "at rest and normal force this long before releasing", lo=0.0, hi=60.0)
+    release_force_n: float = param(25.0, "N", "user force back to 'normal' below this", lo=0.0, hi=500.0, lo_open=True)
+    release_ramp_s: float = param(1.0, "s", "smooth ramp of the tunnel off", lo=0.0, hi=60.0)
+    manual_reset: bool = param(False, "-", "stay in 'holding' until an operator resets", choices=None)
+
+
+@dataclass(frozen=True)
+class TriggerConfig:
+    """Fall triggers: Stable Gait Criterion (7.4) and the safety zone baseline (7.2)."""
+
+    kind: str = param("sgc", "-", "which trigger arms the tunnel", choices=("sgc", "safety_zone", "none"))
+    sgc_delta_m2_s2: float = param(0.01, "m^2/s^2", "delta of eq 7.23", lo=0.0, hi=10.0, lo_open=True)
+    sgc_step_time_s: float = param(0.55, "s", "EMA time constant = step time (section 7.4)", lo=0.05, hi=10.0)
+    sgc_estimate_step_time: bool = param(True, "-", "estimate the step time online from the sway", choices=None)
+    sgc_forward: bool = param(True, "-", "extend SGC to the forward axis (oscillation of forward velocity)", choices=None)
+    sgc_forward_delta_m2_s4: float = param(0.25, "m^2/s^4", "delta of the forward-axis criterion", lo=0.0, hi=100.0, lo_open=True)
+    zone_y1_m: float = param(0.05, "m", "|Y1| = 5 cm (thesis typo .05 cm), section 7.2.1.1", lo=0.0, hi=1.0, lo_open=True)
+    zone_range_m: float = param(0.15, "m", "Y2 - Y1 = 0.15 m, section 7.2.1.1", lo=0.0, hi=1.0, lo_open=True)
+    zone_stiffness_n_m: float = param(600.0, "N/m", "K > 533 N/m, eq 7.9", lo=0.0, hi=1e6, lo_open=True)
+    zone_damping_ns_m: float = param(900.0, "N*s/m", "b = 900 N*s/m, section 7.2.1.1", lo=0.0, hi=1e6)
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Loop timing."""
+
+    rate_hz: float = param(200.0, "Hz", "control rate (README: bus load and plant bandwidth)", lo=100.0, hi=1000.0)
+    stale_after_s: float = param(0.05, "s", "a measurement older than this is stale", lo=0.0, hi=10.0, lo_open=True)
+    decel_mps2: float = param(1.0, "m/s^2", "deceleration of the safe stop (within the slip bound)", lo=0.0, hi=20.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class WalkerConfig:
+    """The whole configuration; nested tables mirror the TOML file."""
+
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)
+    interaction: InteractionConfig = field(default_factory=InteractionConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    qp: QPConfig = field(default_factory=QPConfig)
+    tunnel: TunnelConfig = field(default_factory=TunnelConfig)
+    trigger: TriggerConfig = field(default_factory=TriggerConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+
+    @property
+    def dt_s(self) -> float:
+        """Control period in seconds."""
+        return 1.0 / self.control.rate_hz
+
+
+def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
+    key = f"{section}.{f.name}" if section else f.name
+    md = f.metadata
+    default = f.default
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true/false, got {value!r}")
+        return value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        if md.get("choices") and value not in md["choices"]:
+            raise ConfigError(f"{key}: {value!r} is not one of {', '.join(md['choices'])}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+    elif isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{key}: expected a number [{md.get('unit')}], got {value!r}")
+    if not math.isfinite(float(value)):
+        raise ConfigError(f"{key}: must be finite, got {value!r}")
+    lo, hi = md.get("lo"), md.get("hi")
+    unit = md.get("unit", "")
+    if lo is not None and (value < lo or (md.get("lo_open") and value == lo)):
+        op = ">" if md.get("lo_open") else ">="
+        raise ConfigError(f"{key} = {value} {unit}: must be {op} {lo}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{key} = {value} {unit}: must be <= {hi}")
+    return type(default)(value)
+
+
+def validate(obj: T, section: str = "") -> T:
+    """Check every field of a config dataclass (recursively) against its range.
+
+    Raises
+    ------
+    ConfigError
+        On the first value out of range, naming the key and its unit.
+    """
+    for f in dataclasses.fields(obj):  # type: ignore[arg-type]
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            validate(value, f.name if not section else f"{section}.{f.name}")
+        else:
+            _check_value(section, f, value)
+    return obj
+
+
+def from_dict(cls: type[T], data: dict[str, Any], section: str = "") -> T:
+    """Build a config dataclass from nested dicts, rejecting unknown keys."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{section or 'config'}: expected a table, got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"[{section}]" if section else "top level"
+        raise ConfigError(f"unknown key(s) at {where}: {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        f = fields[name]
+        sub = f"{section}.{name}" if section else name
+        if f.default_factory is not dataclasses.MISSING:  # nested table
+            kwargs[name] = from_dict(f.default_factory, value, sub)  # type: ignore[arg-type]
+        else:
+            kwargs[name] = _check_value(section, f, value)
+    return validate(cls(**kwargs))
+
+
+def merge(cfg: T, overrides: dict[str, Any], section: str = "") -> T:
+    """Return ``cfg`` with nested ``overrides`` applied (same rules as a file)."""
+    base = dataclasses.asdict(cfg)  # type: ignore[call-overload]
+
+    def deep(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+        out = dict(a)
+        for k, v in b.items():
+            out[k] = deep(a[k], v) if isinstance(v, dict) and isinstance(a.get(k), dict) else v
+        return out
+
+    return from_dict(type(cfg), deep(base, overrides), section)
+
+
+def load_config(path: str | Path | None = None) -> WalkerConfig:
+    """Load a :class:`WalkerConfig` from a TOML file (defaults when ``path`` is None).
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, is not valid TOML, or holds unknown keys or
+        out-of-range values.
+    """
+    if path is None:
+        return validate(WalkerConfig())
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as e:
+        raise ConfigError(f"config file not found: {p}") from e
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from e
+    return from_dict(WalkerConfig, data)
+
+
+def describe(cfg: Any = None) -> list[tuple[str, Any, str, str]]:
+    """Rows ``(key, value, unit, source)`` for every parameter (for docs and logs)."""
+    cfg = WalkerConfig() if cfg is None else cfg
+    rows: list[tuple[str, Any, str, str]] = []
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            rows += [(f"{f.name}.{k}", val, u, s) for k, val, u, s in describe(v)]
+        else:
+            rows.append((f.name, v, f.metadata["unit"], f.metadata["source"]))
+    return rows
