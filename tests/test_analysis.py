@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -379,7 +380,8 @@ def test_cli_plot_writes_the_two_figures(tmp_path: Path, capsys: pytest.CaptureF
 
 
 def test_python_dash_m_entry_point() -> None:
-    out = subprocess.run(
-        [sys.executable, "-m", "walker_qp.analysis", "stability"], capture_output=True, text=True, check=True
-    ).stdout
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))}
+    cmd = [sys.executable, "-m", "walker_qp.analysis", "stability"]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=root, env=env).stdout
     assert "b > 42.7" in out and "b > 5.003" in out and "18.058 dB" in out and "Verdict: stable" in out
