@@ -70,6 +70,7 @@ class GeometryConfig:
     wheel_separation_d_m: float = param(0.18, "m", "ASOC wheel track D, eq 4.1 (plausible value)", lo=0.0, hi=2.0, lo_open=True)
     asoc_distance_l_m: float = param(0.30, "m", "l', platform centre to ASOC pivot, eq 4.6", lo=0.0, hi=3.0, lo_open=True)
     asoc_angle_theta_rad: float = param(math.pi / 2, "rad", "theta of eq 4.6 (pi/2: ASOCs left and right)", lo=-math.pi, hi=math.pi)
+    homed_caster_angle_rad: float = param(-math.pi / 2, "rad", "caster angles alpha_1 = alpha_2 after homing (-pi/2: rolling forward)", lo=-math.pi, hi=math.pi)
 
 
 @dataclass(frozen=True)
@@ -168,7 +169,7 @@ class TriggerConfig:
     sgc_step_time_s: float = param(0.55, "s", "EMA time constant = step time (section 7.4)", lo=0.05, hi=10.0)
     sgc_estimate_step_time: bool = param(True, "-", "estimate the step time online from the sway", choices=None)
     sgc_forward: bool = param(True, "-", "extend SGC to the forward axis (oscillation of forward velocity)", choices=None)
-    sgc_forward_delta_m2_s4: float = param(0.25, "m^2/s^4", "delta of the forward-axis criterion", lo=0.0, hi=100.0, lo_open=True)
+    sgc_forward_delta_m2_s2: float = param(0.02, "m^2/s^2", "delta of the forward-axis criterion", lo=0.0, hi=100.0, lo_open=True)
     zone_y1_m: float = param(0.05, "m", "|Y1| = 5 cm (thesis typo .05 cm), section 7.2.1.1", lo=0.0, hi=1.0, lo_open=True)
     zone_range_m: float = param(0.15, "m", "Y2 - Y1 = 0.15 m, section 7.2.1.1", lo=0.0, hi=1.0, lo_open=True)
     zone_stiffness_n_m: float = param(600.0, "N/m", "K > 533 N/m, eq 7.9", lo=0.0, hi=1e6, lo_open=True)

@@ -29,7 +29,6 @@ if TYPE_CHECKING:
 
 BODE_FILE = "analysis_bode.png"
 REGION_FILE = "analysis_stability_region.png"
-_BOX = {"fc": "white", "ec": "none", "alpha": 0.85, "pad": 1.0}
 
 
 def _figure(width_in: float = 6.4, height_in: float = 4.2, rows: int = 1) -> tuple[Figure, list]:
@@ -63,28 +62,24 @@ def bode_figure(p: LoopParams, omega_rad_s: np.ndarray | None = None) -> Figure:
     if math.isfinite(m.phase_crossover_rad_s) and math.isfinite(m.gain_margin_db):
         wpc = m.phase_crossover_rad_s
         ax_m.vlines(wpc, -m.gain_margin_db, 0.0, color="C3", lw=1.5)
-        ax_m.annotate(
-            f"GM {m.gain_margin_db:.1f} dB\n@ {wpc:.2f} rad/s",
-            (wpc, -m.gain_margin_db / 2),
-            xytext=(6, 0),
-            textcoords="offset points",
+        ax_m.text(
+            0.03,
+            0.08,
+            f"GM {m.gain_margin_db:.1f} dB at phase crossover {wpc:.2f} rad/s",
+            transform=ax_m.transAxes,
             fontsize=8,
             color="C3",
-            va="center",
-            bbox=_BOX,
         )
     if math.isfinite(m.gain_crossover_rad_s) and math.isfinite(m.phase_margin_deg):
         wgc = m.gain_crossover_rad_s
         ax_p.vlines(wgc, -180.0, -180.0 + m.phase_margin_deg, color="C2", lw=1.5)
-        ax_p.annotate(
-            f"PM {m.phase_margin_deg:.1f}°\n@ {wgc:.2f} rad/s",
-            (wgc, -180.0 + m.phase_margin_deg / 2),
-            xytext=(6, 0),
-            textcoords="offset points",
+        ax_p.text(
+            0.03,
+            0.08,
+            f"PM {m.phase_margin_deg:.1f}° at gain crossover {wgc:.2f} rad/s",
+            transform=ax_p.transAxes,
             fontsize=8,
             color="C2",
-            va="center",
-            bbox=_BOX,
         )
     ax_m.set_ylabel("|G(jω)| [dB]")
     ax_p.set_ylabel("∠G(jω) [deg]")

@@ -1,0 +1,119 @@
+"""The simulated world (walker + patient + sensors) and the in-memory backend.
+
+:class:`SimWorld` is the one simulation; the in-memory backend here and the
+simulated CAN node (:mod:`sim.can_node`) both drive it, so the two give the same
+trajectory up to the bus delay.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.patient import Patient
+from sim.plant import Sensors, WalkerPlant
+from sim.scenario import Scenario
+from walker_qp.config import WalkerConfig
+from walker_qp.kinematics import Kinematics
+from walker_qp.types import Command, Measurement, WalkerBackend
+
+Array = NDArray[np.float64]
+
+#: Physics step of the simulation [s]; control periods are split into substeps of at most this.
+MAX_SIM_STEP_S = 1e-3
+
+
+class SimWorld:
+    """Walker plant, patient and sensors, deterministic given the scenario's seed.
+
+    Parameters
+    ----------
+    cfg
+        Walker configuration (geometry, plant, sensors).
+    scenario
+        Subject, path, fall and seed.
+    seed
+        Overrides ``scenario.seed`` (sweep repetitions).
+    """
+
+    def __init__(self, cfg: WalkerConfig, scenario: Scenario, seed: int | None = None) -> None:
+        self.cfg, self.scenario = cfg, scenario
+        self.seed = scenario.seed if seed is None else seed
+        self.kin = Kinematics(cfg.geometry)
+        self.plant = WalkerPlant(self.kin, cfg.plant, MAX_SIM_STEP_S)
+        self.patient = Patient(scenario.subject, list(scenario.segments), scenario.fall)
+        self.reset()
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+        self.sensors = Sensors(self.cfg.sensor, self.rng)
+        self.plant.reset(np.full(2, self.cfg.geometry.homed_caster_angle_rad))
+        self.patient.reset(self.plant.pose[:2], float(self.plant.pose[2]))
+        self.t_s = 0.0
+
+    def advance(self, wheel_cmd_mps: Array, duration_s: float) -> None:
+        """Hold the wheel commands for ``duration_s`` (substeps of <= 1 ms)."""
+        n = max(1, int(np.ceil(duration_s / MAX_SIM_STEP_S - 1e-9)))
+        h = duration_s / n
+        if abs(h - self.plant.dt_s) > 1e-12:
+            self.plant = _retimed(self.plant, self.cfg, h)
+        cmd = np.asarray(wheel_cmd_mps, dtype=float)
+        for _ in range(n):
+            self.plant.step(cmd)
+            self.t_s += h
+            pose = self.plant.pose
+            self.patient.step(self.t_s, h, pose[:2], self.plant.velocity_world, float(pose[2]),
+                              float(self.plant.twist_base[2]))
+
+    def measure(self) -> Measurement:
+        """Noisy encoder and F/T readings now."""
+        wrench = self.patient.wrench_base(float(self.plant.pose[2]))
+        return Measurement(self.t_s, self.sensors.encoders(self.plant.wheel_positions_m), self.sensors.wrench(wrench))
+
+    def truth(self) -> dict[str, Any]:
+        """Ground truth for the cycle log and the ch. 8 metrics."""
+        st = self.patient.state
+        return {
+            "walker_pose": self.plant.pose.tolist(),
+            "walker_velocity_world": self.plant.velocity_world.tolist(),
+            "wheel_speeds_mps": self.plant.wheel_speeds_mps.tolist(),
+            "alphas_rad": self.plant.alphas_rad.tolist(),
+            "torso_m": st.torso_m.tolist(),
+            "falling": st.falling,
+            "fallen": st.fallen,
+            "fall_excursion_m": st.fall_excursion_m,
+            "interaction_force_n": st.interaction_force_n.tolist(),
+        }
+
+
+def _retimed(plant: WalkerPlant, cfg: WalkerConfig, dt_s: float) -> WalkerPlant:
+    """Same plant state with a different physics step."""
+    new = WalkerPlant(plant.kin, cfg.plant, dt_s)
+    new.__dict__.update({k: v for k, v in plant.__dict__.items() if k not in ("ad", "bd", "dt_s")})
+    return new
+
+
+class InMemoryBackend(WalkerBackend):
+    """The simulated walker called directly, no bus: one ``step`` = one control period."""
+
+    def __init__(self, cfg: WalkerConfig, scenario: Scenario, seed: int | None = None) -> None:
+        self.world = SimWorld(cfg, scenario, seed)
+        self.dt_s = cfg.dt_s
+        self.closed = False
+
+    def reset(self) -> Measurement:
+        self.world.reset()
+        self.closed = False
+        return self.world.measure()
+
+    def step(self, command: Command) -> Measurement:
+        self.world.advance(command.wheel_velocities_mps, self.dt_s)
+        return self.world.measure()
+
+    def truth(self) -> dict[str, Any]:
+        return self.world.truth()
+
+    def close(self) -> None:
+        self.closed = True

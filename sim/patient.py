@@ -1,0 +1,219 @@
+"""Simulated patient: walks a path with a periodic lateral sway, pushes the walker
+through the interaction spring-damper (section 5.2), and may fall.
+
+Gait (section 7.4, fig 7.4-7.5): the torso follows the intended path plus a
+lateral sway with exactly one maximum and one minimum per stride; its shape can
+be skewed (hemiparetic-like asymmetry) without adding extrema.
+
+Fall: from the onset time the torso leaves its gait and diverges like an
+inverted pendulum in the fall direction, ``m e'' = k_d e - F_int . d``, with the
+toppling stiffness ``k_d = m g (1 - BWS) / L`` (BWS: the body-weight-support
+fraction the linear drive carries, section 3.2).  It is resisted only by the
+interaction force with the walker: if the walker runs away the patient falls
+(``|e| >= fall_limit_m``), if it holds the patient is caught.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+G_MPS2 = 9.81
+
+
+@dataclass(frozen=True)
+class Subject:
+    """One simulated patient.
+
+    Attributes are in SI units; ``sway_skew`` in [0, 0.3) skews the sway shape
+    (0 = sinusoid) and ``sway_asymmetry`` shifts the sway's time split between
+    the left and right step (0 = symmetric; hemiparetic gait is asymmetric).
+    """
+
+    name: str = "S1"
+    mass_kg: float = 70.0
+    pendulum_length_m: float = 1.0
+    body_weight_support: float = 0.85
+    speed_mps: float = 0.4
+    stride_time_s: float = 1.1
+    sway_amplitude_m: float = 0.025
+    sway_skew: float = 0.0
+    sway_asymmetry: float = 0.0
+    interaction_stiffness_n_m: float = 150.0
+    interaction_damping_ns_m: float = 15.0
+    yaw_stiffness_nm_rad: float = 20.0
+    yaw_damping_nms_rad: float = 3.0
+    stumble_speed_mps: float = 0.15
+    fall_limit_m: float = 0.35
+
+    @property
+    def toppling_stiffness_n_m(self) -> float:
+        """``k_d = m g (1 - BWS) / L`` [N/m]: the fall's destabilising stiffness."""
+        return self.mass_kg * G_MPS2 * (1.0 - self.body_weight_support) / self.pendulum_length_m
+
+
+def sway_shape(phase: float, skew: float, asymmetry: float) -> float:
+    """Unit sway over one stride, ``phase`` in [0, 1): one max and one min per period.
+
+    A warped sinusoid ``sin(2 pi phi(phase))`` with a monotone phase warp (so the
+    number of extrema is unchanged), plus a small second harmonic scaled by
+    ``skew``; ``skew < 0.25`` keeps the derivative's sign pattern of a sine.
+    """
+    a = max(-0.45, min(0.45, asymmetry))
+    ph = phase % 1.0
+    # monotone warp: the first half-stride lasts (0.5 + a/2), the second (0.5 - a/2)
+    split = 0.5 + 0.5 * a
+    warped = 0.5 * ph / split if ph < split else 0.5 + 0.5 * (ph - split) / (1.0 - split)
+    x = 2.0 * math.pi * warped
+    return math.sin(x) + skew * math.sin(2.0 * x) * 0.5
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A piece of path: duration [s], forward speed [m/s], yaw rate [rad/s],
+    sideways speed [m/s] (sideways steps), in the patient's heading frame."""
+
+    kind: str
+    duration_s: float
+    speed_mps: float = 0.0
+    yaw_rate_rad_s: float = 0.0
+    lateral_speed_mps: float = 0.0
+
+
+@dataclass(frozen=True)
+class Fall:
+    """Fall onset time [s] and direction ``left``, ``right`` or ``forward``."""
+
+    onset_s: float
+    direction: str = "right"
+
+
+@dataclass
+class PatientState:
+    """Ground truth of the patient (world frame)."""
+
+    path_position_m: Array = field(default_factory=lambda: np.zeros(2))
+    path_heading_rad: float = 0.0
+    path_twist: Array = field(default_factory=lambda: np.zeros(3))  # smoothed (v_fwd, v_lat, yaw rate)
+    torso_m: Array = field(default_factory=lambda: np.zeros(2))
+    torso_velocity_mps: Array = field(default_factory=lambda: np.zeros(2))
+    falling: bool = False
+    fallen: bool = False
+    fall_excursion_m: float = 0.0
+    fall_rate_mps: float = 0.0
+    fall_dir: Array = field(default_factory=lambda: np.zeros(2))
+    fall_origin_m: Array = field(default_factory=lambda: np.zeros(2))
+    stride_phase: float = 0.0
+    interaction_force_n: Array = field(default_factory=lambda: np.zeros(2))
+    interaction_moment_nm: float = 0.0
+
+
+class Patient:
+    """Integrates the patient and returns the wrench on the walker's handle.
+
+    Parameters
+    ----------
+    subject
+        Who walks.
+    segments
+        The path; after the last segment the patient stands still.
+    fall
+        Fall onset and direction, or None.
+    smoothing_s
+        Time constant of the patient's speed changes (starts and stops are smooth).
+    """
+
+    def __init__(self, subject: Subject, segments: list[Segment], fall: Fall | None = None,
+                 smoothing_s: float = 0.6) -> None:
+        self.subject, self.segments, self.fall = subject, segments, fall
+        self.smoothing_s = smoothing_s
+        self._ends = np.cumsum([s.duration_s for s in segments]) if segments else np.zeros(0)
+        self.state = PatientState()
+
+    def reset(self, walker_position_m: Array, walker_heading_rad: float) -> None:
+        self.state = PatientState(path_position_m=np.array(walker_position_m[:2], dtype=float),
+                                  path_heading_rad=walker_heading_rad,
+                                  torso_m=np.array(walker_position_m[:2], dtype=float))
+
+    def intended_twist(self, t_s: float) -> Array:
+        """Commanded ``(v_fwd, v_lat, yaw_rate)`` of the segment active at ``t_s``."""
+        i = int(np.searchsorted(self._ends, t_s, side="right"))
+        if i >= len(self.segments):
+            return np.zeros(3)
+        s = self.segments[i]
+        return np.array([s.speed_mps, s.lateral_speed_mps, s.yaw_rate_rad_s])
+
+    @property
+    def duration_s(self) -> float:
+        return float(self._ends[-1]) if len(self._ends) else 0.0
+
+    def step(self, t_s: float, dt_s: float, walker_position_m: Array, walker_velocity_mps: Array,
+             walker_heading_rad: float, walker_yaw_rate: float) -> None:
+        """Advance the patient ``dt_s`` and update the interaction force on the walker."""
+        st, sub = self.state, self.subject
+        if self.fall is not None and not st.falling and t_s >= self.fall.onset_s:
+            self._start_fall(walker_heading_rad)
+        k = dt_s / self.smoothing_s
+        if not st.falling:
+            st.path_twist += k * (self.intended_twist(t_s) - st.path_twist)
+            v_fwd, v_lat, w = st.path_twist
+            c, s = math.cos(st.path_heading_rad), math.sin(st.path_heading_rad)
+            st.path_position_m += dt_s * np.array([c * v_fwd - s * v_lat, s * v_fwd + c * v_lat])
+            st.path_heading_rad += w * dt_s
+            # the sway grows with walking speed: standing still has no stride
+            walking = min(1.0, math.hypot(v_fwd, v_lat) / max(sub.speed_mps, 1e-6))
+            st.stride_phase += dt_s / sub.stride_time_s * (1.0 if walking > 0.05 else 0.0)
+            lateral = np.array([-math.sin(st.path_heading_rad), math.cos(st.path_heading_rad)])
+            sway = sub.sway_amplitude_m * walking * sway_shape(st.stride_phase, sub.sway_skew, sub.sway_asymmetry)
+            new_torso = st.path_position_m + sway * lateral
+            st.torso_velocity_mps = (new_torso - st.torso_m) / dt_s
+            st.torso_m = new_torso
+        else:
+            self._fall_step(dt_s)
+        self._interaction(walker_position_m, walker_velocity_mps, walker_heading_rad, walker_yaw_rate)
+
+    def _start_fall(self, heading_rad: float) -> None:
+        st = self.state
+        assert self.fall is not None
+        c, s = math.cos(heading_rad), math.sin(heading_rad)
+        d = {"forward": (c, s), "left": (-s, c), "right": (s, -c)}[self.fall.direction]
+        st.falling = True
+        st.fall_dir = np.array(d)
+        st.fall_origin_m = st.torso_m.copy()
+        st.fall_excursion_m = 0.0
+        # a stumble starts the fall, on top of the torso's own velocity in that direction
+        st.fall_rate_mps = float(st.torso_velocity_mps @ st.fall_dir) + self.subject.stumble_speed_mps
+
+    def _fall_step(self, dt_s: float) -> None:
+        st, sub = self.state, self.subject
+        if st.fallen:
+            st.torso_velocity_mps = np.zeros(2)
+            return
+        f_on_patient = -float(st.interaction_force_n @ st.fall_dir)  # walker pulls back
+        acc = (sub.toppling_stiffness_n_m * st.fall_excursion_m + f_on_patient) / sub.mass_kg
+        st.fall_rate_mps += acc * dt_s
+        st.fall_excursion_m += st.fall_rate_mps * dt_s
+        if abs(st.fall_excursion_m) >= sub.fall_limit_m:
+            st.fallen = True
+            st.fall_excursion_m = math.copysign(sub.fall_limit_m, st.fall_excursion_m)
+        st.torso_velocity_mps = st.fall_rate_mps * st.fall_dir
+        st.torso_m = st.fall_origin_m + st.fall_excursion_m * st.fall_dir
+
+    def _interaction(self, p_w: Array, v_w: Array, psi_w: float, w_w: float) -> None:
+        """Spring-damper between torso and handle (section 5.2), world frame."""
+        st, sub = self.state, self.subject
+        st.interaction_force_n = (sub.interaction_stiffness_n_m * (st.torso_m - p_w[:2])
+                                  + sub.interaction_damping_ns_m * (st.torso_velocity_mps - v_w[:2]))
+        yaw_target = st.path_heading_rad
+        st.interaction_moment_nm = (sub.yaw_stiffness_nm_rad * (yaw_target - psi_w)
+                                    + sub.yaw_damping_nms_rad * ((0.0 if st.falling else st.path_twist[2]) - w_w))
+
+    def wrench_base(self, walker_heading_rad: float) -> Array:
+        """True handle wrench ``(F_x, F_y, M_z)`` in the walker's base frame."""
+        c, s = math.cos(walker_heading_rad), math.sin(walker_heading_rad)
+        f = self.state.interaction_force_n
+        return np.array([c * f[0] + s * f[1], -s * f[0] + c * f[1], self.state.interaction_moment_nm])

@@ -1,0 +1,219 @@
+"""Fall triggers: the Stable Gait Criterion (thesis section 7.4, eq 7.23) and the
+safety zone baseline (section 7.2, eq 7.1, KineAssist).
+
+Both read the same estimator outputs (:class:`TriggerInputs`) and answer
+"unstable?" each cycle, so they are interchangeable by config
+(``trigger.kind``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from walker_qp.config import TriggerConfig
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class TriggerInputs:
+    """Estimator outputs a trigger needs (world frame unless stated).
+
+    Attributes
+    ----------
+    t_s, dt_s
+        Time and period [s].
+    position_m, velocity_mps, acceleration_mps2
+        World ``(x, y)`` Kalman estimates (eqs 6.1-6.9).
+    heading_rad, yaw_rate_rad_s
+        Platform heading and its rate.
+    """
+
+    t_s: float
+    dt_s: float
+    position_m: Array
+    velocity_mps: Array
+    acceleration_mps2: Array
+    heading_rad: float
+    yaw_rate_rad_s: float
+
+
+def heading_frame_kinematics(inp: TriggerInputs) -> tuple[float, float, float, float]:
+    """Forward/lateral velocity and acceleration in the walker's heading frame.
+
+    ``v_b = R(psi)^T v``; the lateral acceleration of the heading-frame
+    displacement ``f = integral of v_b,y`` is ``(R^T a)_y - Omega v_b,x``: the
+    centripetal term of a turn is removed, so a steady turn is not a lateral
+    acceleration.  The forward one is ``(R^T a)_x + Omega v_b,y``.
+
+    Returns
+    -------
+    (v_fwd [m/s], v_lat [m/s], a_fwd [m/s^2], a_lat [m/s^2])
+    """
+    c, s = math.cos(inp.heading_rad), math.sin(inp.heading_rad)
+    vx, vy = inp.velocity_mps
+    ax, ay = inp.acceleration_mps2
+    v_fwd, v_lat = c * vx + s * vy, -s * vx + c * vy
+    a_fwd, a_lat = c * ax + s * ay, -s * ax + c * ay
+    w = inp.yaw_rate_rad_s
+    return v_fwd, v_lat, a_fwd + w * v_lat, a_lat - w * v_fwd
+
+
+def sgc_value(f: float, f_hat: float, f_ddot: float) -> float:
+    """Stable Gait Criterion ``g = (f - f_hat) f''`` [m^2/s^2] (eq 7.23, Lemma 7.1)."""
+    return (f - f_hat) * f_ddot
+
+
+class StepTimeEstimator:
+    """Step time from the sway itself: half the period between successive
+    upward crossings of ``f - f_hat`` (one max and one min per stride, section 7.4).
+
+    A crossing counts only after the signal has left a hysteresis band, and the
+    estimate is clamped to a physiological range, so noise cannot shorten the
+    EMA time constant.
+    """
+
+    def __init__(self, initial_s: float, band_m: float = 0.003, lo_s: float = 0.3, hi_s: float = 1.5) -> None:
+        self.value_s = initial_s
+        self.band_m, self.lo_s, self.hi_s = band_m, lo_s, hi_s
+        self._armed = False
+        self._last_up: float | None = None
+
+    def update(self, t_s: float, deviation_m: float) -> float:
+        if deviation_m < -self.band_m:
+            self._armed = True
+        elif deviation_m > self.band_m and self._armed:
+            self._armed = False
+            if self._last_up is not None:
+                stride = t_s - self._last_up
+                step = min(max(0.5 * stride, self.lo_s), self.hi_s)
+                self.value_s += 0.3 * (step - self.value_s)
+            self._last_up = t_s
+        return self.value_s
+
+
+class StableGaitCriterion:
+    """SGC on the lateral displacement in the heading frame (eq 7.23).
+
+    ``f`` integrates the heading-frame lateral velocity, ``f''`` is the Kalman
+    acceleration in that frame (:func:`heading_frame_kinematics`) and ``f_hat``
+    an EMA of ``f`` with time constant equal to the step time, updated only while
+    ``g <= delta``.  Optionally the same criterion runs on the forward axis, on
+    ``f_x = integral (v_fwd - EMA(v_fwd))``: the per-step oscillation of the
+    forward velocity about its moving mean.
+    """
+
+    name = "sgc"
+
+    def __init__(self, cfg: TriggerConfig) -> None:
+        self.cfg = cfg
+        self.reset()
+
+    def reset(self) -> None:
+        """Re-arm: forget the EMA and the displacement integrals."""
+        self.f = self.f_hat = 0.0
+        self.fx = self.fx_hat = 0.0
+        self.v_mean = 0.0
+        self.g = self.g_fwd = 0.0
+        self.step_time = StepTimeEstimator(self.cfg.sgc_step_time_s)
+        self.fired_axis = ""
+
+    @property
+    def tau_s(self) -> float:
+        """EMA time constant [s]: the step time (configured or estimated)."""
+        return self.step_time.value_s if self.cfg.sgc_estimate_step_time else self.cfg.sgc_step_time_s
+
+    def update(self, inp: TriggerInputs) -> bool:
+        """Advance one cycle; True when the gait is unstable (``g > delta``)."""
+        v_fwd, v_lat, a_fwd, a_lat = heading_frame_kinematics(inp)
+        dt = inp.dt_s
+        self.f += v_lat * dt
+        self.g = sgc_value(self.f, self.f_hat, a_lat)
+        lateral = self.g > self.cfg.sgc_delta_m2_s2
+        k = dt / max(self.tau_s, dt)
+        if not lateral:
+            self.f_hat += k * (self.f - self.f_hat)
+            if self.cfg.sgc_estimate_step_time:
+                self.step_time.update(inp.t_s, self.f - self.f_hat)
+        forward = False
+        if self.cfg.sgc_forward:
+            # forward displacement about the moving-mean progression, same lemma
+            self.fx += (v_fwd - self.v_mean) * dt
+            self.g_fwd = sgc_value(self.fx, self.fx_hat, a_fwd)
+            forward = self.g_fwd > self.cfg.sgc_forward_delta_m2_s2
+            if not forward:
+                self.v_mean += k * (v_fwd - self.v_mean)
+                self.fx_hat += k * (self.fx - self.fx_hat)
+        self.fired_axis = "lateral" if lateral else ("forward" if forward else "")
+        return lateral or forward
+
+    @property
+    def value(self) -> float:
+        return self.g
+
+
+class SafetyZone:
+    """KineAssist-style safety zone (eq 7.1): unstable when ``|Y| > Y1``.
+
+    ``Y`` is the lateral displacement from the line the walker started on (the
+    frame latched at :meth:`reset`), which is why turns and side steps trip it
+    (section 7.3).
+    """
+
+    name = "safety_zone"
+
+    def __init__(self, cfg: TriggerConfig) -> None:
+        self.cfg = cfg
+        self.origin: Array | None = None
+        self.frame_rad = 0.0
+        self.y = 0.0
+        self.fired_axis = ""
+
+    def reset(self) -> None:
+        self.origin = None
+
+    def lateral(self, position_m: Array) -> float:
+        """Lateral displacement ``Y`` [m] in the zone's frame."""
+        if self.origin is None:
+            return 0.0
+        d = np.asarray(position_m) - self.origin
+        return float(-math.sin(self.frame_rad) * d[0] + math.cos(self.frame_rad) * d[1])
+
+    def update(self, inp: TriggerInputs) -> bool:
+        if self.origin is None:
+            self.origin = np.array(inp.position_m, dtype=float)
+            self.frame_rad = inp.heading_rad
+        self.y = self.lateral(inp.position_m)
+        fired = abs(self.y) > self.cfg.zone_y1_m
+        self.fired_axis = "lateral" if fired else ""
+        return fired
+
+    @property
+    def value(self) -> float:
+        return self.y
+
+
+class NoTrigger:
+    """Never fires (tunnel off)."""
+
+    name = "none"
+    value = 0.0
+    fired_axis = ""
+
+    def reset(self) -> None:
+        pass
+
+    def update(self, inp: TriggerInputs) -> bool:
+        return False
+
+
+Trigger = StableGaitCriterion | SafetyZone | NoTrigger
+
+
+def make_trigger(cfg: TriggerConfig) -> Trigger:
+    """The trigger named by ``cfg.kind``."""
+    return {"sgc": StableGaitCriterion, "safety_zone": SafetyZone, "none": NoTrigger}[cfg.kind](cfg)  # type: ignore[operator]
