@@ -1,0 +1,273 @@
+"""Entry point: ``python -m walker_qp.run``.
+
+With no hardware named it runs the default scenario (a walk with a fall) against
+the simulated walker, as fast as the machine allows, shows progress, prints a
+summary and writes the per-cycle MCAP log.  ``--json`` prints one JSON object
+instead of the human summary.  This module is the only one in ``walker_qp``
+that reaches into ``sim`` and ``hw`` (lazily, to build the backend).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from walker_qp.config import WalkerConfig, load_config, merge
+from walker_qp.controller import Controller, make_solver
+from walker_qp.cyclelog import CYCLE_TOPIC, SUMMARY_TOPIC, CycleLogWriter
+from walker_qp.errors import WalkerError
+from walker_qp.log import logger
+from walker_qp.types import WalkerBackend
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m walker_qp.run", description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", type=Path, help="walker TOML config (defaults: thesis values)")
+    p.add_argument("--scenario", type=Path, help="scenario TOML (default: the shipped 'default' walk with a fall)")
+    p.add_argument("--duration", type=float, help="simulated duration [s] (default: the scenario's)")
+    p.add_argument("--rate-hz", type=float, help="control rate, 100-1000 Hz (default: config, 200 Hz)")
+    p.add_argument("--solver", help="QP backend (default: config qp.solver)")
+    p.add_argument("--trigger", choices=("sgc", "safety_zone", "none"), help="fall trigger (default: config)")
+    p.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
+    p.add_argument("--realtime", action="store_true", help="pace the loop at the control rate (wall clock)")
+    p.add_argument("--can", metavar="INTERFACE:CHANNEL", help="CAN bus, e.g. socketcan:can0 or virtual:walker0")
+    p.add_argument("--log", type=Path, help="cycle log path (default: runs/walker-<time>.mcap)")
+    p.add_argument("--plot", type=Path, metavar="DIR", help="write the ch. 7-8 figures as PNG into DIR")
+    p.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+@dataclass
+class RunResult:
+    """What a run measured (also what ``--json`` prints)."""
+
+    summary: dict[str, Any]
+    records: list[dict[str, Any]] = field(default_factory=list)
+
+
+def resolve_config(args: argparse.Namespace, scenario_overrides: dict[str, Any]) -> WalkerConfig:
+    """Config file, then the scenario's overrides, then command-line flags."""
+    cfg = load_config(args.config)
+    if scenario_overrides:
+        cfg = merge(cfg, scenario_overrides)
+    cli: dict[str, Any] = {}
+    if args.rate_hz is not None:
+        cli.setdefault("control", {})["rate_hz"] = float(args.rate_hz)
+    if args.solver:
+        cli.setdefault("qp", {})["solver"] = args.solver
+    if args.trigger:
+        cli.setdefault("trigger", {})["kind"] = args.trigger
+    return merge(cfg, cli) if cli else cfg
+
+
+def check_stability(cfg: WalkerConfig) -> list[str]:
+    """Refuse admittance parameters outside the exact stable region (ch. 5 analysis)."""
+    try:
+        from walker_qp.analysis.stability import check_admittance
+    except ImportError:  # analysis package not installed in this build
+        return []
+    return check_admittance(cfg)
+
+
+def make_backend(args: argparse.Namespace, cfg: WalkerConfig, scenario: Any) -> WalkerBackend:
+    """The in-memory simulator, or the CAN layer when ``--can`` names a bus."""
+    from sim.backend import InMemoryBackend
+
+    if args.can:
+        try:
+            from hw.backend import make_can_backend
+        except ImportError as e:
+            raise WalkerError(f"--can needs the CAN layer (hw.backend): {e}") from e
+        return make_can_backend(args.can, cfg, scenario, seed=args.seed)
+    return InMemoryBackend(cfg, scenario, seed=args.seed)
+
+
+def run_loop(
+    cfg: WalkerConfig,
+    backend: WalkerBackend,
+    controller: Controller,
+    n_cycles: int,
+    log: CycleLogWriter | None = None,
+    realtime: bool = False,
+    progress: bool = False,
+    keep_records: bool = True,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The one explicit control loop: measure -> step -> log -> actuate.
+
+    Returns the cycle records and loop timing (deadline misses, jitter).
+    """
+    period = cfg.dt_s
+    truth = getattr(backend, "truth", None)
+    records: list[dict[str, Any]] = []
+    misses = 0
+    lateness: list[float] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_cycles, unit="cycle", desc="walk", file=sys.stderr, mininterval=0.5)
+    gc_was = gc.isenabled()
+    gc.disable()  # no collector pauses inside the loop; collected between chunks below
+    try:
+        meas = backend.reset()
+        t_next = time.perf_counter() + period
+        for k in range(n_cycles):
+            t0 = time.perf_counter()
+            cmd = controller.step(meas)
+            t1 = time.perf_counter()
+            if t1 - t0 > period:
+                misses += 1
+            rec = controller.record
+            rec["cycle"] = k
+            if truth is not None:
+                rec["truth"] = truth()
+            if log is not None:
+                log.write(CYCLE_TOPIC, float(rec.get("t_s", k * period)), rec)
+            if keep_records:
+                records.append(rec)
+            meas = backend.step(cmd)
+            if realtime:
+                now = time.perf_counter()
+                if now < t_next:
+                    time.sleep(t_next - now)
+                lateness.append(max(0.0, time.perf_counter() - t_next))
+                t_next += period
+            if k % 1000 == 999:
+                gc.collect(0)
+                if bar is not None:
+                    bar.update(1000)
+        if bar is not None:
+            bar.update(n_cycles - bar.n)
+    finally:
+        if gc_was:
+            gc.enable()
+        if bar is not None:
+            bar.close()
+        backend.close()
+    timing = {"deadline_misses": misses}
+    if lateness:
+        timing["jitter_us_p99"] = float(np.percentile(lateness, 99) * 1e6)
+    return records, timing
+
+
+def summarize(cfg: WalkerConfig, controller: Controller, records: list[dict[str, Any]], timing: dict[str, Any],
+              log_path: Path | None, scenario: Any, wall_s: float) -> dict[str, Any]:
+    from sim import metrics
+
+    solve = [r["qp_solve_us"] for r in records if "qp_solve_us" in r]
+    steps = [r["step_us"] for r in records if "step_us" in r]
+    s = controller.stats
+    fall_onset = scenario.fall.onset_s if scenario.fall is not None else None
+    summary: dict[str, Any] = {
+        "scenario": scenario.name,
+        "cycles": s.cycles,
+        "sim_duration_s": s.cycles * cfg.dt_s,
+        "wall_time_s": wall_s,
+        "control_rate_hz": cfg.control.rate_hz,
+        "solver": controller.solver.name,
+        "max_wheel_speed_mps": metrics.peak_wheel_speed_mps(records),
+        "wheel_speed_limit_mps": cfg.limits.wheel_speed_max_mps,
+        "qp_solve_us_p50": float(np.percentile(solve, 50)) if solve else 0.0,
+        "qp_solve_us_p99": float(np.percentile(solve, 99)) if solve else 0.0,
+        "step_us_p50": float(np.percentile(steps, 50)) if steps else 0.0,
+        "step_us_p99": float(np.percentile(steps, 99)) if steps else 0.0,
+        "fallbacks": s.fallbacks,
+        "fallback_reasons": dict(s.fallback_reasons),
+        "faults": dict(s.faults),
+        "stop_cycles": s.stop_cycles,
+        "log_path": str(log_path) if log_path else None,
+        "trigger": cfg.trigger.kind,
+        "slip_force_limit_n": cfg.limits.slip_force_max_n,
+        "time_in_fallback_s": metrics.time_in_fallback_s(records, cfg.dt_s),
+    }
+    summary.update(timing)
+    summary.update(metrics.fall_metrics(records, fall_onset, cfg.tunnel.rest_speed_mps))
+    return summary
+
+
+def human_summary(s: dict[str, Any]) -> str:
+    def f(v: Any, unit: str = "", nd: int = 3) -> str:
+        return "-" if v is None else (f"{v:.{nd}f}{unit}" if isinstance(v, float) else f"{v}{unit}")
+
+    lines = [
+        f"walker_qp: scenario '{s['scenario']}', {s['cycles']} cycles = {s['sim_duration_s']:.1f} s simulated "
+        f"at {s['control_rate_hz']:.0f} Hz in {s['wall_time_s']:.1f} s wall",
+        f"  QP ({s['solver']}): solve p50 {s['qp_solve_us_p50']:.1f} us, p99 {s['qp_solve_us_p99']:.1f} us; "
+        f"controller step p50 {s['step_us_p50']:.0f} us, p99 {s['step_us_p99']:.0f} us; "
+        f"deadline misses {s['deadline_misses']}",
+        f"  wheel speed: max {s['max_wheel_speed_mps']:.3f} m/s of limit {s['wheel_speed_limit_mps']:.3f} m/s; "
+        f"support force peak {s['peak_support_force_n']:.1f} N of {s['slip_force_limit_n']:.0f} N",
+        f"  fallbacks {s['fallbacks']} {s['fallback_reasons'] or ''}; faults {s['faults'] or 'none'}",
+        f"  fall: onset {f(s['fall_onset_s'], ' s', 2)}, trigger '{s['trigger']}' at {f(s['triggered_at_s'], ' s', 2)} "
+        f"(latency {f(s['detection_latency_s'], ' s', 3)}), false triggers {s['false_triggers']}",
+        f"  support: response time {f(s['response_time_s'], ' s', 2)} (thesis 0.8 s), critical distance "
+        f"{f(s['critical_distance_m'], ' m', 3)} (thesis 0.06 m), patient fell: {'YES' if s['patient_fell'] else 'no'}",
+        f"  cycle log: {s['log_path']}",
+    ]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> RunResult:
+    """Run one trial as the command line asks."""
+    from sim.scenario import load_scenario, shipped
+
+    scenario = load_scenario(args.scenario) if args.scenario else shipped("default")
+    cfg = resolve_config(args, scenario.controller)
+    for w in check_stability(cfg):
+        logger.warning(w)
+    duration = args.duration if args.duration is not None else scenario.total_duration_s
+    if not (duration > 0):
+        raise WalkerError(f"--duration must be > 0, got {duration}")
+    n_cycles = int(round(duration / cfg.dt_s))
+    controller = Controller(cfg, make_solver(cfg))
+    backend = make_backend(args, cfg, scenario)
+    log_path = args.log or Path("runs") / f"walker-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    t0 = time.perf_counter()
+    with CycleLogWriter(log_path) as log:
+        log.write_config(cfg)
+        records, timing = run_loop(cfg, backend, controller, n_cycles, log, realtime=args.realtime,
+                                   progress=not args.no_progress and not args.json)
+        extra = getattr(backend, "report", None)
+        if callable(extra):
+            timing.update(extra())
+        summary = summarize(cfg, controller, records, timing, log_path, scenario, time.perf_counter() - t0)
+        log.write(SUMMARY_TOPIC, summary["sim_duration_s"], summary)
+    if args.plot:
+        from sim.figures import run_figures
+
+        summary["figures"] = [str(p) for p in run_figures(records, summary, args.plot, cfg, scenario)]
+    return RunResult(summary, records)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        result = run(args)
+    except WalkerError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: the walker was brought to rest", file=sys.stderr)
+        return 130
+    if args.json:
+        print(json.dumps(result.summary, indent=None, default=float))
+    else:
+        print(human_summary(result.summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
