@@ -247,6 +247,16 @@ class SafetyFilter:
         self.tol = cfg.limits.hard_row_tolerance
         self.decel_step = cfg.control.decel_mps2 * cfg.dt_s
         self.last_problem: Problem | None = None
+        self.warm_up()
+
+    def warm_up(self) -> None:
+        """Solve one dummy problem so the backend's one-off setup is not paid in a real cycle."""
+        t = np.zeros((4, 3))
+        t[:, 0] = 1.0
+        try:
+            self.backend.solve(self.builder.build(np.zeros(3), np.zeros(3), t, None))
+        except Exception:
+            pass
 
     def fallback(self, candidate: Array, u_prev: Array) -> Array:
         """Rate-limited move from ``u_prev`` towards ``candidate`` (deceleration bound)."""

@@ -1,0 +1,173 @@
+"""Safety properties over wide input ranges (hypothesis): whatever the state and the
+forces, the command that leaves the controller is finite and inside the wheel-speed
+box (and the slip polygon while the tunnel is on)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import solvers
+from solvers.base import Backend, Problem, Solution
+from walker_qp.config import WalkerConfig, merge
+from walker_qp.controller import Controller
+from walker_qp.kinematics import Kinematics
+from walker_qp.safety_filter import SafetyFilter, TunnelInputs, enforce_hard_limits, hard_rows_at
+from walker_qp.types import Measurement
+
+CFG = WalkerConfig()
+#: Same limits with a deadline no shared test machine can miss (timing is benchmarked, not unit-tested).
+CFG_NO_DEADLINE = merge(CFG, {"qp": {"solve_deadline_us": 1e6}})
+KIN = Kinematics(CFG.geometry)
+W_MAX = CFG.limits.wheel_speed_max_mps
+
+finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
+wild = st.one_of(st.floats(allow_nan=True, allow_infinity=True), finite)
+angle = st.floats(-10.0, 10.0, allow_nan=False)
+vec = lambda n, s=finite: st.lists(s, min_size=n, max_size=n).map(np.array)  # noqa: E731
+
+tunnels = st.one_of(
+    st.none(),
+    st.builds(
+        TunnelInputs,
+        ramp=st.floats(0.0, 1.0),
+        heading_rad=angle,
+        position_m=vec(2, st.floats(-5, 5)),
+        velocity_mps=vec(2, st.floats(-3, 3)),
+        anchor_m=vec(2, st.floats(-5, 5)),
+        force_n=vec(2, st.floats(-500, 500)),
+        stiffness_n_m=st.just(np.full(2, CFG.tunnel.stiffness_n_m)),
+        damping_ns_m=st.just(np.full(2, CFG.tunnel.damping_ns_m)),
+    ),
+)
+
+
+def _reachable(tunnel: TunnelInputs | None, sf: SafetyFilter) -> TunnelInputs | None:
+    """What the controller does before every build: keep the anchor within the spring's reach."""
+    from walker_qp.tunnel import drag_anchor
+
+    if tunnel is not None:
+        tunnel.anchor_m = drag_anchor(tunnel.position_m, tunnel.anchor_m, tunnel.stiffness_n_m,
+                                      sf.builder.max_spring_force_n)
+    return tunnel
+
+
+def _assert_safe(u: np.ndarray, t: np.ndarray, sf: SafetyFilter) -> None:
+    assert np.all(np.isfinite(u))
+    assert np.max(np.abs(t @ u)) <= W_MAX  # exact, no tolerance
+    poly_a, poly_h = sf.builder.polygon()
+    if poly_a is not None:
+        assert np.all(poly_a @ u <= poly_h + 1e-9 * max(1.0, float(np.max(np.abs(poly_h)))))
+
+
+@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(vec(3, wild), vec(3, st.floats(-3, 3)), angle, angle, tunnels)
+def test_filtered_command_is_finite_and_inside_the_wheel_box(u_ref, u_prev, a1, a2, tunnel):
+    sf = SafetyFilter(CFG, solvers.get_backend("daqp"))
+    t = KIN.wheel_matrix(np.array([a1, a2]))
+    res = sf.filter(u_ref, u_prev, t, _reachable(tunnel, sf))
+    _assert_safe(res.command, t, sf)
+
+
+@settings(max_examples=300, deadline=None)
+@given(vec(3, st.floats(-3, 3)), vec(3, st.floats(-3, 3)), angle, angle, tunnels)
+def test_problem_is_feasible_for_every_state(u_ref, u_prev, a1, a2, tunnel):
+    """u = 0 (and s = the tunnel residual) satisfies every row: feasible by construction."""
+    sf = SafetyFilter(CFG_NO_DEADLINE, solvers.get_backend("daqp"))
+    t = KIN.wheel_matrix(np.array([a1, a2]))
+    pr = sf.builder.build(u_ref, u_prev, t, _reachable(tunnel, sf))
+    z = np.zeros(5)
+    if sf.builder.tunnel_active:
+        z[3:] = -pr.u[4:6]  # c R 0 - s = rhs  =>  s = -rhs
+    assert np.all(pr.violation(z) <= 1e-9)
+    res = sf.filter(u_ref, u_prev, t, tunnel)
+    assert res.source == "qp", res.reason
+
+
+class GarbageBackend(Backend):
+    """Returns a point far outside every limit (a solver bug)."""
+
+    name = "garbage"
+
+    def __init__(self, x: np.ndarray) -> None:
+        super().__init__()
+        self.x = x
+
+    def solve(self, problem: Problem) -> Solution:
+        return Solution(True, self.x.copy(), "optimal")
+
+
+@settings(max_examples=300, deadline=None)
+@given(vec(5, wild), vec(3, st.floats(-3, 3)), angle, angle)
+def test_a_bad_solver_answer_never_leaves_the_filter(x, u_ref, a1, a2):
+    sf = SafetyFilter(CFG, GarbageBackend(x))
+    t = KIN.wheel_matrix(np.array([a1, a2]))
+    res = sf.filter(u_ref, np.zeros(3), t, None)
+    _assert_safe(res.command, t, sf)
+    gu, h = hard_rows_at(x[:3], t, None, None, W_MAX)
+    if not np.all(np.isfinite(x[:3])) or np.max(gu - h) > CFG.limits.hard_row_tolerance * W_MAX:
+        assert res.source == "fallback"
+
+
+@settings(max_examples=500, deadline=None)
+@given(vec(3, st.floats(-1e6, 1e6)), angle, angle)
+def test_enforce_hard_limits_is_exact_and_keeps_direction(u, a1, a2):
+    t = KIN.wheel_matrix(np.array([a1, a2]))
+    out, lam = enforce_hard_limits(u, t, W_MAX)
+    assert np.max(np.abs(t @ out)) <= W_MAX
+    assert 0.0 <= lam <= 1.0
+    np.testing.assert_allclose(out, lam * u)
+    if np.max(np.abs(t @ u)) <= W_MAX:
+        assert lam == 1.0
+
+
+measurements = st.builds(
+    Measurement,
+    t_s=st.floats(0, 100),
+    wheel_positions_m=vec(4, wild),
+    wrench_base=vec(3, wild),
+    age_s=st.one_of(st.just(0.0), st.floats(allow_nan=True)),
+    faults=st.sampled_from([(), ("bus_error",), ("frame_invalid",)]),
+)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(measurements, min_size=1, max_size=30))
+def test_controller_never_raises_and_always_commands_inside_the_box(seq):
+    ctl = Controller(CFG)
+    for m in seq:
+        cmd = ctl.step(m)
+        assert np.all(np.isfinite(cmd.wheel_velocities_mps))
+        assert np.max(np.abs(cmd.wheel_velocities_mps)) <= W_MAX
+        assert np.all(np.isfinite(cmd.velocity_base))
+    assert ctl.stats.cycles == len(seq)
+
+
+def test_bad_inputs_are_counted_and_logged(caplog):
+    ctl = Controller(CFG)
+    ok = Measurement(0.0, np.zeros(4), np.zeros(3))
+    ctl.step(ok)
+    cmd = ctl.step(Measurement(0.005, np.zeros(4), np.array([math.nan, 0.0, 0.0])))
+    assert ctl.stats.faults["force_invalid"] == 1 and cmd.fault_bits & 1
+    cmd = ctl.step(Measurement(0.010, np.full(4, math.inf), np.zeros(3)))
+    assert ctl.stats.faults["encoder_invalid"] == 1 and cmd.stop
+    cmd = ctl.step(Measurement(0.015, np.zeros(4), np.zeros(3), age_s=1.0))
+    assert ctl.stats.faults["stale"] == 1 and cmd.stop
+    assert any("faults" in r.message for r in caplog.records)
+
+
+def test_safe_stop_decelerates_within_the_bound():
+    """After a fault the walker comes to rest at no more than decel_mps2 (within the slip bound)."""
+    ctl = Controller(CFG)
+    ctl.step(Measurement(0.0, np.zeros(4), np.zeros(3)))
+    ctl.u_prev = np.array([0.6, 0.0, 0.0])
+    speeds = []
+    for k in range(200):
+        cmd = ctl.step(Measurement(0.005 * k, np.zeros(4), np.zeros(3), faults=("bus_error",)))
+        speeds.append(cmd.velocity_base[0])
+    dv = -np.diff([0.6, *speeds])
+    assert np.all(dv <= CFG.control.decel_mps2 * CFG.dt_s + 1e-12)
+    assert speeds[-1] == 0.0
