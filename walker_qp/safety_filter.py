@@ -165,7 +165,26 @@ class QPBuilder:
         self.poly_a = np.zeros((self.sides, 3))
         self.poly_h = np.zeros(self.sides)
         self.tunnel_active = False
-        self._rot = np.zeros((2, 2))
+        # constant parts of the layout, written once: the wheel box bounds and the
+        # free tunnel/polygon rows (rows 4.. hold zeros and infinite bounds while off)
+        pr = self.problem
+        pr.l[WHEEL_ROWS] = -self.w_max
+        pr.u[WHEEL_ROWS] = self.w_max
+        pr.l[TUNNEL_ROWS.start :] = -INF
+        pr.u[TUNNEL_ROWS.start :] = INF
+        pr.P[3, 3] = pr.P[4, 4] = self.rho
+        self._w = tuple(float(w) for w in self.w_diag)
+        # preallocated views and scratch arrays of the hot path (build() allocates no arrays)
+        self._q_u = pr.q[:3]
+        self._a_wheel = pr.A[WHEEL_ROWS, :3]
+        self._a_poly2 = pr.A[self.poly_rows, :2]
+        self._u_poly = pr.u[self.poly_rows]
+        self._poly_a2 = self.poly_a[:, :2]
+        self._gd = np.zeros((2, 3))  # [diag(b + K dt) R(psi) | K (p - p*)]: support force = G u_xy + d
+        self._ngd = np.zeros((self.sides, 3))  # normals @ _gd
+        self._ngd_a, self._ngd_d = self._ngd[:, :2], self._ngd[:, 2]
+        self._neg_w = -self.w_diag
+        self._tmp3 = np.zeros(3)
 
     def build(self, u_ref: Array, u_prev: Array, t: Array, tunnel: TunnelInputs | None) -> Problem:
         """Fill the QP for this cycle and return it (the same object every cycle).
@@ -182,46 +201,58 @@ class QPBuilder:
             Tunnel inputs, or None while the tunnel is off.
         """
         pr = self.problem
-        P, qv, A, l, u = pr.P, pr.q, pr.A, pr.l, pr.u
-        P[:] = 0.0
-        wd = self.w_diag + self.smoothing
-        P[0, 0], P[1, 1], P[2, 2] = wd
-        qv[:3] = -(self.w_diag * u_ref + self.smoothing * u_prev)
-        qv[3:] = 0.0
-        A[:] = 0.0
-        A[WHEEL_ROWS, :3] = t
-        l[WHEEL_ROWS] = -self.w_max
-        u[WHEEL_ROWS] = self.w_max
+        P, A, l, u = pr.P, pr.A, pr.l, pr.u
+        # cost: W + lambda I on u, rho * ramp on s; q_u = -(W u_ref + lambda u_prev)
+        lam = self.smoothing
+        wx, wy, wz = self._w
+        P[0, 0], P[1, 1], P[2, 2] = wx + lam, wy + lam, wz + lam
+        np.multiply(self._neg_w, u_ref, out=self._q_u)
+        if lam:
+            np.multiply(u_prev, -lam, out=self._tmp3)
+            self._q_u += self._tmp3
+        # wheel box (hard, always): -w_max <= T u <= w_max (bounds are constant)
+        self._a_wheel[...] = t
         active = tunnel is not None and tunnel.ramp > 0.0
-        self.tunnel_active = active
-        pr.hard_rows[self.poly_rows] = active
+        if active != self.tunnel_active:
+            self.tunnel_active = active
+            pr.hard_rows[self.poly_rows] = active
+            if not active:  # back to free rows: zero coefficients, infinite bounds
+                A[TUNNEL_ROWS.start :] = 0.0
+                l[TUNNEL_ROWS] = -INF
+                u[TUNNEL_ROWS.start :] = INF
+                P[3, 3] = P[4, 4] = self.rho
         if not active:
-            P[3, 3] = P[4, 4] = self.rho
-            l[TUNNEL_ROWS.start :] = -INF
-            u[TUNNEL_ROWS.start :] = INF
             return pr
         assert tunnel is not None
         P[3, 3] = P[4, 4] = self.rho * tunnel.ramp
         c, s = math.cos(tunnel.heading_rad), math.sin(tunnel.heading_rad)
-        rot = self._rot
-        rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1] = c, -s, s, c
         adm = self.cfg.admittance
-        k, bt = tunnel.stiffness_n_m, tunnel.damping_ns_m
-        # tunnel law, soft: c R u_xy - s = rhs  (eq 7.26-7.27), c per axis
-        c_tunnel = tunnel_gain(adm.mass_kg, adm.damping_ns_m, bt, k, self.dt_s)
-        A[TUNNEL_ROWS, :2] = c_tunnel[:, None] * rot
+        m0, b0, dt = adm.mass_kg, adm.damping_ns_m, self.dt_s
+        kx, ky = float(tunnel.stiffness_n_m[0]), float(tunnel.stiffness_n_m[1])
+        bx, by = float(tunnel.damping_ns_m[0]), float(tunnel.damping_ns_m[1])
+        px, py = float(tunnel.position_m[0]), float(tunnel.position_m[1])
+        ax_, ay_ = float(tunnel.anchor_m[0]), float(tunnel.anchor_m[1])
+        # tunnel law, soft: c R u_xy - s = rhs  (eq 7.26-7.27), c per world axis
+        cx, cy = tunnel_gain(m0, b0, bx, kx, dt), tunnel_gain(m0, b0, by, ky, dt)
+        A[4, 0], A[4, 1] = cx * c, -cx * s
+        A[5, 0], A[5, 1] = cy * s, cy * c
         A[4, 3] = A[5, 4] = -1.0
-        rhs = tunnel_rhs(tunnel.force_n, tunnel.velocity_mps, tunnel.position_m, tunnel.anchor_m,
-                         adm.mass_kg, k, self.dt_s)
-        l[TUNNEL_ROWS] = rhs
-        u[TUNNEL_ROWS] = rhs
+        rx = tunnel_rhs(float(tunnel.force_n[0]), float(tunnel.velocity_mps[0]), px, ax_, m0, kx, dt)
+        ry = tunnel_rhs(float(tunnel.force_n[1]), float(tunnel.velocity_mps[1]), py, ay_, m0, ky, dt)
+        l[4] = u[4] = rx
+        l[5] = u[5] = ry
         # slip polygon, hard: n_k . (diag(b + K dt) R u_xy + K (p - p*)) <= F_max cos(pi/N)
-        c_support = support_force_gain(bt, k, self.dt_s)
-        self.poly_a[:, :2] = self.normals @ (c_support[:, None] * rot)
-        self.poly_h[:] = self.apothem_n - self.normals @ (k * (tunnel.position_m - tunnel.anchor_m))
-        A[self.poly_rows, :3] = self.poly_a
-        l[self.poly_rows] = -INF
-        u[self.poly_rows] = self.poly_h
+        # one product N [G | d] with G = diag(b + K dt) R(psi) and d = K (p - p*)
+        gx, gy = support_force_gain(bx, kx, dt), support_force_gain(by, ky, dt)
+        gd = self._gd
+        gd[0, 0], gd[0, 1], gd[0, 2] = gx * c, -gx * s, kx * (px - ax_)
+        gd[1, 0], gd[1, 1], gd[1, 2] = gy * s, gy * c, ky * (py - ay_)
+        nw = self._ngd
+        np.dot(self.normals, gd, out=nw)
+        self._poly_a2[...] = self._ngd_a
+        np.subtract(self.apothem_n, self._ngd_d, out=self.poly_h)
+        self._a_poly2[...] = self._ngd_a
+        self._u_poly[...] = self.poly_h
         return pr
 
     def polygon(self) -> tuple[Array | None, Array | None]:
