@@ -6,9 +6,11 @@ lateral sway with exactly one maximum and one minimum per stride; its shape can
 be skewed (hemiparetic-like asymmetry) without adding extrema.
 
 Fall: from the onset time the torso leaves its gait and diverges like an
-inverted pendulum in the fall direction, ``m e'' = k_d e - F_int . d``, with the
-toppling stiffness ``k_d = m g (1 - BWS) / L`` (BWS: the body-weight-support
-fraction the linear drive carries, section 3.2).  It is resisted only by the
+inverted pendulum in the fall direction,
+``m e'' = k_d e + F_c exp(-t / tau_c) - F_int . d``, with the toppling stiffness
+``k_d = m g (1 - BWS) / L`` (BWS: the body-weight-support fraction the linear
+drive carries, section 3.2) and a collapse force ``F_c`` (the stance leg giving
+way) that starts it.  It is resisted only by the
 interaction force with the walker: if the walker runs away the patient falls
 (``|e| >= fall_limit_m``), if it holds the patient is caught.
 """
@@ -32,12 +34,15 @@ class Subject:
     Attributes are in SI units; ``sway_skew`` in [0, 0.3) skews the sway shape
     (0 = sinusoid) and ``sway_asymmetry`` shifts the sway's time split between
     the left and right step (0 = symmetric; hemiparetic gait is asymmetric).
+    ``forward_oscillation`` is the per-step oscillation of the forward speed as a
+    fraction of it (two per stride).  In a fall the gait's own velocity dies out
+    with ``fall_stop_time_s`` while the torso topples.
     """
 
     name: str = "S1"
     mass_kg: float = 70.0
     pendulum_length_m: float = 1.0
-    body_weight_support: float = 0.85
+    body_weight_support: float = 0.88
     speed_mps: float = 0.4
     stride_time_s: float = 1.1
     sway_amplitude_m: float = 0.025
@@ -45,10 +50,14 @@ class Subject:
     sway_asymmetry: float = 0.0
     interaction_stiffness_n_m: float = 150.0
     interaction_damping_ns_m: float = 15.0
-    yaw_stiffness_nm_rad: float = 20.0
-    yaw_damping_nms_rad: float = 3.0
-    stumble_speed_mps: float = 0.15
+    yaw_stiffness_nm_rad: float = 40.0
+    yaw_damping_nms_rad: float = 6.0
+    forward_oscillation: float = 0.08
+    stumble_speed_mps: float = 0.05
+    collapse_force_n: float = 40.0
+    collapse_time_s: float = 0.5
     fall_limit_m: float = 0.35
+    fall_stop_time_s: float = 0.3
 
     @property
     def toppling_stiffness_n_m(self) -> float:
@@ -107,6 +116,8 @@ class PatientState:
     fall_rate_mps: float = 0.0
     fall_dir: Array = field(default_factory=lambda: np.zeros(2))
     fall_origin_m: Array = field(default_factory=lambda: np.zeros(2))
+    coast_velocity_mps: Array = field(default_factory=lambda: np.zeros(2))
+    fall_time_s: float = 0.0
     stride_phase: float = 0.0
     interaction_force_n: Array = field(default_factory=lambda: np.zeros(2))
     interaction_moment_nm: float = 0.0
@@ -167,9 +178,13 @@ class Patient:
             # the sway grows with walking speed: standing still has no stride
             walking = min(1.0, math.hypot(v_fwd, v_lat) / max(sub.speed_mps, 1e-6))
             st.stride_phase += dt_s / sub.stride_time_s * (1.0 if walking > 0.05 else 0.0)
-            lateral = np.array([-math.sin(st.path_heading_rad), math.cos(st.path_heading_rad)])
+            heading = np.array([math.cos(st.path_heading_rad), math.sin(st.path_heading_rad)])
+            lateral = np.array([-heading[1], heading[0]])
             sway = sub.sway_amplitude_m * walking * sway_shape(st.stride_phase, sub.sway_skew, sub.sway_asymmetry)
-            new_torso = st.path_position_m + sway * lateral
+            # forward speed oscillates twice a stride: offset = integral of osc * v * sin(4 pi phase)
+            surge = -sub.forward_oscillation * v_fwd * sub.stride_time_s / (4 * math.pi) * math.cos(
+                4 * math.pi * st.stride_phase)
+            new_torso = st.path_position_m + sway * lateral + surge * heading
             st.torso_velocity_mps = (new_torso - st.torso_m) / dt_s
             st.torso_m = new_torso
         else:
@@ -185,8 +200,11 @@ class Patient:
         st.fall_dir = np.array(d)
         st.fall_origin_m = st.torso_m.copy()
         st.fall_excursion_m = 0.0
+        # the gait's own velocity (minus its part along the fall) dies out smoothly
+        v = st.torso_velocity_mps
+        st.coast_velocity_mps = v - (v @ st.fall_dir) * st.fall_dir
         # a stumble starts the fall, on top of the torso's own velocity in that direction
-        st.fall_rate_mps = float(st.torso_velocity_mps @ st.fall_dir) + self.subject.stumble_speed_mps
+        st.fall_rate_mps = float(v @ st.fall_dir) + self.subject.stumble_speed_mps
 
     def _fall_step(self, dt_s: float) -> None:
         st, sub = self.state, self.subject
@@ -194,13 +212,17 @@ class Patient:
             st.torso_velocity_mps = np.zeros(2)
             return
         f_on_patient = -float(st.interaction_force_n @ st.fall_dir)  # walker pulls back
-        acc = (sub.toppling_stiffness_n_m * st.fall_excursion_m + f_on_patient) / sub.mass_kg
+        st.fall_time_s += dt_s
+        collapse = sub.collapse_force_n * math.exp(-st.fall_time_s / sub.collapse_time_s)
+        acc = (sub.toppling_stiffness_n_m * st.fall_excursion_m + collapse + f_on_patient) / sub.mass_kg
         st.fall_rate_mps += acc * dt_s
         st.fall_excursion_m += st.fall_rate_mps * dt_s
         if abs(st.fall_excursion_m) >= sub.fall_limit_m:
             st.fallen = True
             st.fall_excursion_m = math.copysign(sub.fall_limit_m, st.fall_excursion_m)
-        st.torso_velocity_mps = st.fall_rate_mps * st.fall_dir
+        st.coast_velocity_mps *= math.exp(-dt_s / sub.fall_stop_time_s)
+        st.fall_origin_m = st.fall_origin_m + st.coast_velocity_mps * dt_s
+        st.torso_velocity_mps = st.fall_rate_mps * st.fall_dir + st.coast_velocity_mps
         st.torso_m = st.fall_origin_m + st.fall_excursion_m * st.fall_dir
 
     def _interaction(self, p_w: Array, v_w: Array, psi_w: float, w_w: float) -> None:

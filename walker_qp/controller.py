@@ -20,7 +20,7 @@ import solvers
 from walker_qp.admittance import Admittance
 from walker_qp.config import WalkerConfig
 from walker_qp.errors import SolverNotAvailableError
-from walker_qp.estimation import Odometry, StateEstimator
+from walker_qp.estimation import Odometry, StateEstimator, torso_noise
 from walker_qp.fall_prevention import FallPrevention, TunnelState
 from walker_qp.kinematics import Kinematics
 from walker_qp.log import RateLimitedLog
@@ -59,6 +59,20 @@ def make_solver(cfg: WalkerConfig, name: str | None = None) -> solvers.Backend:
         return solvers.get_backend(name, **opts)
     except solvers.SolverNotAvailableError as e:
         raise SolverNotAvailableError(str(e)) from e
+
+
+def torso_reading(pose: Array, force_world_n: Array, velocity_world: Array, stiffness_n_m: float,
+                  damping_ns_m: float) -> Array:
+    """Torso reading from the walker pose and the handle force (section 5.2).
+
+    The interaction ``F = K (p_t - p_w) + b (v_t - v_w)`` gives
+    ``p_w + F/K + (b/K) v_w = p_t + (b/K) v_t``, linear in the torso's state: the
+    torso filter's ``H = [1, b/K, 0]``.  The walker's heading rides along (third
+    axis), so the SGC's heading frame comes from the same responsive filter.
+    """
+    tau = damping_ns_m / stiffness_n_m
+    return np.array([pose[0] + force_world_n[0] / stiffness_n_m + tau * velocity_world[0],
+                     pose[1] + force_world_n[1] / stiffness_n_m + tau * velocity_world[1], pose[2]])
 
 
 def rot2(angle_rad: float) -> Array:
@@ -100,6 +114,11 @@ class Controller:
         self.solver = solver if solver is not None else make_solver(cfg)
         self.filter = SafetyFilter(cfg, self.solver)
         self.estimator = StateEstimator(cfg.estimator, self.dt_s)
+        # torso of the user, through the interaction model of section 5.2: p_torso = p_walker + F / K
+        tau_i = cfg.interaction.damping_ns_m / cfg.interaction.stiffness_n_m
+        h_torso = np.array([1.0, tau_i, 0.0])  # the reading sees p + (b/K) v of the torso (section 5.2)
+        self.torso = StateEstimator(cfg.estimator, self.dt_s, noise=torso_noise(cfg.estimator, self.dt_s),
+                                    h_rows=[h_torso, h_torso, np.array([1.0, 0.0, 0.0])])
         self.odometry = Odometry(self.kin, np.zeros(2))
         self.trigger = make_trigger(cfg.trigger)
         self.fall = FallPrevention(cfg.tunnel)
@@ -113,6 +132,7 @@ class Controller:
         a0 = np.full(2, homed) if alphas0_rad is None else np.asarray(alphas0_rad, dtype=float)
         self.odometry.reset(a0, pose0)
         self.estimator.reset(pose0)
+        self.torso.reset(pose0)
         self.trigger.reset()
         self.fall.reset()
         self.solver.reset()
@@ -217,8 +237,15 @@ class Controller:
         r = rot2(heading)
         force_world = r @ wrench[:2]
 
-        # trigger and state machine (sections 7.2, 7.4)
-        fired = self.trigger.update(TriggerInputs(meas.t_s, self.dt_s, pos, vel, acc, heading, yaw_rate))
+        # torso estimate (section 7.4: the SGC watches the torso), then trigger and state machine
+        torso = self.torso.update(torso_reading(pose, force_world, r @ self.u_prev[:2], cfg.interaction.stiffness_n_m,
+                                                cfg.interaction.damping_ns_m))
+        if isinstance(self.trigger, SafetyZone):  # eq 7.1: the walker's own displacement
+            inputs = TriggerInputs(meas.t_s, self.dt_s, pos, vel, acc, heading, yaw_rate)
+        else:
+            inputs = TriggerInputs(meas.t_s, self.dt_s, torso[:2, 0], torso[:2, 1], torso[:2, 2], float(torso[2, 0]),
+                                   float(torso[2, 1]))
+        fired = self.trigger.update(inputs)
         prev_state = self.fall.state
         if isinstance(self.trigger, SafetyZone):
             state = TunnelState.SUPPORTING if fired else TunnelState.NORMAL
@@ -269,6 +296,10 @@ class Controller:
             "est_position": est[:, 0].tolist(),
             "est_velocity": est[:, 1].tolist(),
             "est_acceleration": est[:, 2].tolist(),
+            "torso_position": torso[:2, 0].tolist(),
+            "torso_velocity": torso[:2, 1].tolist(),
+            "torso_acceleration": torso[:2, 2].tolist(),
+            "gait_heading": torso[2, :2].tolist(),
             "trigger": self.trigger.name,
             "trigger_value": float(self.trigger.value),
             "fired": bool(fired),

@@ -5,6 +5,7 @@ Kalman filter per axis (thesis ch. 6, eqs 6.1-6.9), with filterpy.
 from __future__ import annotations
 
 import numpy as np
+from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
@@ -25,15 +26,35 @@ def triple_integrator(dt_s: float) -> tuple[Array, Array]:
     return f, g
 
 
-def make_axis_filter(cfg: EstimatorConfig, dt_s: float, position0: float = 0.0) -> KalmanFilter:
-    """One axis's Kalman filter: state ``[p, v, a]``, ``Q_d = q I`` (eq 6.6),
-    ``H = [1 0 0]``, ``R_d = r`` (eq 6.7).
+def thesis_noise(cfg: EstimatorConfig) -> tuple[Array, float]:
+    """``Q_d = q I`` (eq 6.6) and ``R_d`` (eq 6.7) of the thesis's walker filter."""
+    return cfg.process_noise_q * np.eye(3), cfg.measurement_noise_r
+
+
+def torso_noise(cfg: EstimatorConfig, dt_s: float) -> tuple[Array, float]:
+    """White-jerk process noise (the jerk input of eq 6.2-6.3) and the reading's variance.
+
+    The thesis's ``Q_d = 0.1 I`` puts most of the uncertainty on the position
+    itself, so velocity and acceleration lag by seconds; the SGC needs the
+    torso's acceleration within a fraction of a step, so the torso filter uses
+    the jerk-driven model (``filterpy.common.Q_discrete_white_noise``).
     """
+    q = Q_discrete_white_noise(dim=3, dt=dt_s, var=cfg.torso_jerk_std**2)
+    return q, cfg.torso_measurement_std_m**2
+
+
+def make_axis_filter(cfg: EstimatorConfig, dt_s: float, position0: float = 0.0,
+                     noise: tuple[Array, float] | None = None, h: Array | None = None) -> KalmanFilter:
+    """One axis's Kalman filter: state ``[p, v, a]``, ``F`` of eq 6.3, ``H = [1 0 0]``
+    (eq 6.7) unless ``h`` says otherwise; noise ``(Q_d, R_d)`` defaults to the
+    thesis's (eqs 6.6-6.7).
+    """
+    q, r = thesis_noise(cfg) if noise is None else noise
     kf = KalmanFilter(dim_x=3, dim_z=1)
     kf.F, _ = triple_integrator(dt_s)
-    kf.H = np.array([[1.0, 0.0, 0.0]])
-    kf.Q = cfg.process_noise_q * np.eye(3)
-    kf.R = np.array([[cfg.measurement_noise_r]])
+    kf.H = np.array([[1.0, 0.0, 0.0]]) if h is None else np.asarray(h, dtype=float).reshape(1, 3)
+    kf.Q = q
+    kf.R = np.array([[r]])
     kf.x = np.array([[position0], [0.0], [0.0]])
     kf.P = np.eye(3)
     return kf
@@ -77,7 +98,7 @@ class Odometry:
 
 
 class StateEstimator:
-    """Kalman filters on world ``x``, ``y`` and heading ``psi`` (eqs 6.4-6.9).
+    """Kalman filters on world ``x``, ``y`` (and heading ``psi``) (eqs 6.4-6.9).
 
     Attributes
     ----------
@@ -85,15 +106,19 @@ class StateEstimator:
         (3,) estimates ``(x, y, psi)`` in [m], [m/s], [m/s^2] (rad for psi).
     """
 
-    def __init__(self, cfg: EstimatorConfig, dt_s: float, pose0: Array | None = None) -> None:
-        self.cfg, self.dt_s = cfg, dt_s
+    def __init__(self, cfg: EstimatorConfig, dt_s: float, pose0: Array | None = None,
+                 noise: tuple[Array, float] | None = None, axes: int = 3,
+                 h_rows: list[Array] | None = None) -> None:
+        self.cfg, self.dt_s, self.noise, self.axes = cfg, dt_s, noise, axes
+        self.h_rows = h_rows
         self.reset(pose0)
 
     def reset(self, pose0: Array | None = None) -> None:
-        """Restart the three filters at ``pose0`` with zero velocity and acceleration."""
-        p0 = np.zeros(3) if pose0 is None else np.asarray(pose0, dtype=float)
-        self.filters = [make_axis_filter(self.cfg, self.dt_s, float(p)) for p in p0]
-        self.state = np.zeros((3, 3))  # rows: axis; cols: p, v, a
+        """Restart the filters at ``pose0`` with zero velocity and acceleration."""
+        p0 = np.zeros(self.axes) if pose0 is None else np.asarray(pose0, dtype=float)[: self.axes]
+        hs = self.h_rows or [None] * self.axes
+        self.filters = [make_axis_filter(self.cfg, self.dt_s, float(p), self.noise, h) for p, h in zip(p0, hs, strict=True)]
+        self.state = np.zeros((self.axes, 3))  # rows: axis; cols: p, v, a
         self.state[:, 0] = p0
 
     def update(self, pose: Array) -> Array:

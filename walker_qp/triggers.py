@@ -116,8 +116,10 @@ class StableGaitCriterion:
     def reset(self) -> None:
         """Re-arm: forget the EMA and the displacement integrals."""
         self.f = self.f_hat = 0.0
+        self.f_slope = 0.0
         self.fx = self.fx_hat = 0.0
         self.v_mean = 0.0
+        self.steady_s = 0.0
         self.g = self.g_fwd = 0.0
         self.step_time = StepTimeEstimator(self.cfg.sgc_step_time_s)
         self.fired_axis = ""
@@ -136,20 +138,42 @@ class StableGaitCriterion:
         lateral = self.g > self.cfg.sgc_delta_m2_s2
         k = dt / max(self.tau_s, dt)
         if not lateral:
-            self.f_hat += k * (self.f - self.f_hat)
+            self._update_midline(k, dt)
             if self.cfg.sgc_estimate_step_time:
                 self.step_time.update(inp.t_s, self.f - self.f_hat)
         forward = False
         if self.cfg.sgc_forward:
-            # forward displacement about the moving-mean progression, same lemma
+            # forward displacement about the moving-mean progression, same lemma; it is periodic
+            # (the lemma's premise) only in steady gait, so it is armed only once the mean speed has
+            # been steady for a stride: starts and stops are not periodic and are not judged
             self.fx += (v_fwd - self.v_mean) * dt
             self.g_fwd = sgc_value(self.fx, self.fx_hat, a_fwd)
-            forward = self.g_fwd > self.cfg.sgc_forward_delta_m2_s2
+            forward = self.steady_s >= 2.0 * self.tau_s and self.g_fwd > self.cfg.sgc_forward_delta_m2_s2
             if not forward:
-                self.v_mean += k * (v_fwd - self.v_mean)
+                dv = k * (v_fwd - self.v_mean)
+                self.v_mean += dv
                 self.fx_hat += k * (self.fx - self.fx_hat)
+                steady = abs(dv / dt) < self.cfg.sgc_forward_steady_mps2
+                self.steady_s = self.steady_s + dt if steady else 0.0
         self.fired_axis = "lateral" if lateral else ("forward" if forward else "")
         return lateral or forward
+
+    def _update_midline(self, k: float, dt: float) -> None:
+        """EMA of ``f`` (eq 7.23's ``f_hat``), optionally trend-corrected (Holt).
+
+        The plain EMA lags a drifting midline by ``slope * tau`` (a turn, whose
+        heading lag makes ``f`` ramp; a side step), which the SGC would read as
+        a displacement; the trend term removes that lag for a steady drift and
+        changes nothing for a stationary sway.
+        """
+        if not self.cfg.sgc_trend_correction:
+            self.f_hat += k * (self.f - self.f_hat)
+            return
+        predicted = self.f_hat + self.f_slope * dt
+        new = predicted + k * (self.f - predicted)
+        kb = 0.5 * k  # the slope over a stride (two steps)
+        self.f_slope += kb * ((new - self.f_hat) / dt - self.f_slope)
+        self.f_hat = new
 
     @property
     def value(self) -> float:
