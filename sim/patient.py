@@ -54,8 +54,8 @@ class Subject:
     yaw_damping_nms_rad: float = 6.0
     forward_oscillation: float = 0.08
     stumble_speed_mps: float = 0.05
-    collapse_force_n: float = 40.0
-    collapse_time_s: float = 0.5
+    collapse_force_n: float = 100.0
+    collapse_time_s: float = 0.25
     fall_limit_m: float = 0.35
     fall_stop_time_s: float = 0.3
 
