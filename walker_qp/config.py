@@ -190,6 +190,41 @@ class ControlConfig:
 
 
 @dataclass(frozen=True)
+class CanConfig:
+    """CAN bus, CANopen nodes, watchdogs and real-time options (``hw/``; frames in ``hw/walker.dbc``).
+
+    Node ids, frame ids, scaling and rates are not here: the DBC is their one home.
+    """
+
+    interface: str = param("", "-", "python-can interface (socketcan, pcan, kvaser, slcan, virtual, ...); '' = none named: the simulated walker on a virtual bus")
+    channel: str = param("", "-", "python-can channel (can0, PCAN_USBBUS1, ...); '' = the interface's / python-can config's default")
+    bitrate: int = param(1_000_000, "bit/s", "CAN bitrate (CiA 301 rates up to 1 Mbit/s; the drives and the F/T sensor must match)", lo=10_000, hi=1_000_000)
+    dbc_path: str = param("", "-", "CAN database; '' = the shipped hw/walker.dbc (drives = nodes 1-4, F/T sensor 16, controller 32)")
+    rx_timeout_s: float = param(0.05, "s", "longest wait for a cycle's frames after the SYNC (with --realtime at most half a period)", lo=0.0, hi=1.0, lo_open=True)
+    tx_timeout_s: float = param(0.001, "s", "bus.send timeout: a full transmit queue (bus-off) fails fast instead of blocking the loop", lo=0.0, hi=1.0)
+    heartbeat_timeout_s: float = param(0.25, "s", "CiA 301 heartbeat consumer time: a drive silent this long is 'drive_silent' (producers every 100 ms, DBC GenMsgCycleTime)", lo=0.0, hi=10.0, lo_open=True)
+    boot_timeout_s: float = param(2.0, "s", "time allowed at start for every node to answer and every drive to reach 'operation enabled'", lo=0.0, hi=60.0, lo_open=True)
+    e2e_max_delta_counter: int = param(3, "-", "AUTOSAR E2E MaxDeltaCounter: counter jumps up to this are accepted (lost frames counted), larger ones dropped", lo=1, hi=14)
+    drive_e2e: bool = param(True, "-", "the drives' TPDOs carry E2E counter and CRC (false for stock CiA 402 drives whose TPDOs hold only the mapped objects)")
+    latch_faults: bool = param(True, "-", "bus, drive, heartbeat, e-stop and staleness faults stay active until restart (the walker stays at rest)")
+    stop_cycles: int = param(10, "-", "cycles of zero velocity (halt) sent on exit, after the deceleration ramp and before NMT stop", lo=1, hi=10000)
+    ft_tare_cycles: int = param(0, "-", "at start, average this many F/T readings (handle untouched, drives not enabled) as the offset; 0 = use ft_offset_*", lo=0, hi=100000)
+    ft_offset_fx_n: float = param(0.0, "N", "F/T force offset x, sensor frame (from a tare; README 'Calibrating the F/T offset')", lo=-1000.0, hi=1000.0)
+    ft_offset_fy_n: float = param(0.0, "N", "F/T force offset y, sensor frame", lo=-1000.0, hi=1000.0)
+    ft_offset_fz_n: float = param(0.0, "N", "F/T force offset z, sensor frame", lo=-1000.0, hi=1000.0)
+    ft_offset_tx_nm: float = param(0.0, "N*m", "F/T torque offset x, sensor frame", lo=-100.0, hi=100.0)
+    ft_offset_ty_nm: float = param(0.0, "N*m", "F/T torque offset y, sensor frame", lo=-100.0, hi=100.0)
+    ft_offset_tz_nm: float = param(0.0, "N*m", "F/T torque offset z, sensor frame", lo=-100.0, hi=100.0)
+    ft_mount_yaw_rad: float = param(0.0, "rad", "rotation of the F/T sensor frame about z relative to the base frame (REP 103)", lo=-math.pi, hi=math.pi)
+    log: bool = param(True, "-", "record every CAN frame in and out")
+    log_path: str = param("", "-", "CAN traffic log; the suffix picks the format (.log candump, .asc, .blf); '' = next to the cycle log")
+    sched_fifo_priority: int = param(0, "-", "with --realtime: SCHED_FIFO priority 1-99 for the control thread (0 = normal scheduling)", lo=0, hi=99)
+    cpu: int = param(-1, "-", "with --realtime: pin the control thread to this CPU (-1 = no pinning)", lo=-1, hi=4095)
+    late_after_s: float = param(0.0005, "s", "with --realtime: a SYNC sent later than this after its deadline is a late cycle", lo=0.0, hi=1.0, lo_open=True)
+    sim_rate_hz: float = param(1000.0, "Hz", "physics rate of the simulated walker node when it runs free (--realtime)", lo=50.0, hi=10000.0)
+
+
+@dataclass(frozen=True)
 class WalkerConfig:
     """The whole configuration; nested tables mirror the TOML file."""
 
@@ -204,6 +239,7 @@ class WalkerConfig:
     tunnel: TunnelConfig = field(default_factory=TunnelConfig)
     trigger: TriggerConfig = field(default_factory=TriggerConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    can: CanConfig = field(default_factory=CanConfig)
 
     @property
     def dt_s(self) -> float:

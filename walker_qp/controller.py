@@ -41,10 +41,12 @@ FAULT_BITS: dict[str, int] = {
     "drive_silent": 1 << 5,
     "frame_invalid": 1 << 6,
     "deadline": 1 << 7,
+    "drive_fault": 1 << 8,
+    "estop": 1 << 9,
 }
 
 #: Faults that force a controlled stop (the rest degrade one cycle only).
-STOP_FAULTS = frozenset({"stale", "bus_error", "drive_silent", "encoder_invalid"})
+STOP_FAULTS = frozenset({"stale", "bus_error", "drive_silent", "encoder_invalid", "drive_fault", "estop"})
 
 
 def make_solver(cfg: WalkerConfig, name: str | None = None) -> solvers.Backend:
