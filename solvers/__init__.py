@@ -3,13 +3,19 @@
 Each backend registers itself only when its import works, so a machine without
 one of them still runs with the rest; asking for a missing one raises
 :class:`SolverNotAvailableError` naming the package to install.
+
+Registry names: ``daqp`` (the real-time default, chosen by measurement: see
+``python -m solvers.bench`` and the README), ``osqp``, ``cvxpy`` (generic
+re-solve, reference), ``qpsolvers`` (any qpsolvers solver:
+``get_backend("qpsolvers", solver="clarabel")``) and one ``qpsolvers:<name>``
+entry per qpsolvers solver installed here.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from solvers.base import Backend, Problem, Solution
+from solvers.base import INF, Backend, Problem, Solution, SolverNotAvailableError
 
 #: name -> backend class; filled below by the backends whose import works.
 BACKENDS: dict[str, type[Backend]] = {}
@@ -23,18 +29,18 @@ INSTALL_HINTS: dict[str, str] = {
 _IMPORT_ERRORS: dict[str, str] = {}
 
 try:
-    from solvers.osqp_backend import OSQPBackend
-
-    BACKENDS["osqp"] = OSQPBackend
-except ImportError as e:  # pragma: no cover - depends on the machine
-    _IMPORT_ERRORS["osqp"] = str(e)
-
-try:
     from solvers.daqp_backend import DAQPBackend
 
     BACKENDS["daqp"] = DAQPBackend
-except ImportError as e:  # pragma: no cover
+except ImportError as e:  # pragma: no cover - depends on the machine
     _IMPORT_ERRORS["daqp"] = str(e)
+
+try:
+    from solvers.osqp_backend import OSQPBackend
+
+    BACKENDS["osqp"] = OSQPBackend
+except ImportError as e:  # pragma: no cover
+    _IMPORT_ERRORS["osqp"] = str(e)
 
 try:
     from solvers.cvxpy_backend import CvxpyBackend
@@ -43,14 +49,37 @@ try:
 except ImportError as e:  # pragma: no cover
     _IMPORT_ERRORS["cvxpy"] = str(e)
 
+try:
+    from solvers import qpsolvers_backend as _qps
 
-class SolverNotAvailableError(ImportError):
-    """The requested backend is not installed (the message says what to install)."""
+    BACKENDS["qpsolvers"] = _qps.QpsolversBackend
+    for _name in _qps.installed():
+        BACKENDS[f"qpsolvers:{_name}"] = _qps.backend_class(_name)
+except ImportError as e:  # pragma: no cover
+    _qps = None  # type: ignore[assignment]
+    _IMPORT_ERRORS["qpsolvers"] = str(e)
 
 
 def available() -> list[str]:
     """Names of the backends whose import works on this machine."""
     return sorted(BACKENDS)
+
+
+def _missing(name: str) -> str:
+    """The "not available" message for ``name``: why, and what to install."""
+    base, _, sub = name.partition(":")
+    if base == "qpsolvers" and sub:
+        if _qps is not None:
+            return _qps.missing_message(sub)
+        why = _IMPORT_ERRORS.get("qpsolvers", "not installed")
+        pkg = f"qpsolvers {sub}"
+        return f"QP backend {name!r} is not available ({why}). Install it with: pip install {pkg}"
+    hint = INSTALL_HINTS.get(name)
+    why = _IMPORT_ERRORS.get(name, "not installed" if hint else "unknown backend")
+    msg = f"QP backend {name!r} is not available ({why})."
+    if hint:
+        msg += f" Install it with: pip install {hint}."
+    return msg + f" Available: {', '.join(available()) or 'none'}"
 
 
 def get_backend(name: str, **options: Any) -> Backend:
@@ -62,14 +91,8 @@ def get_backend(name: str, **options: Any) -> Backend:
         If ``name`` is unknown or its package is not installed.
     """
     if name not in BACKENDS:
-        hint = INSTALL_HINTS.get(name)
-        why = _IMPORT_ERRORS.get(name, "unknown backend")
-        msg = f"QP backend {name!r} is not available ({why})."
-        if hint:
-            msg += f" Install it with: pip install {hint}"
-        msg += f" Available: {', '.join(available()) or 'none'}"
-        raise SolverNotAvailableError(msg)
+        raise SolverNotAvailableError(_missing(name))
     return BACKENDS[name](**options)
 
 
-__all__ = ["BACKENDS", "Backend", "Problem", "Solution", "SolverNotAvailableError", "available", "get_backend"]
+__all__ = ["BACKENDS", "INF", "Backend", "Problem", "Solution", "SolverNotAvailableError", "available", "get_backend"]

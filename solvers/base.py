@@ -1,16 +1,22 @@
 """One QP interface for every backend (in the style of qpsolvers).
 
 The problem is ``min 1/2 x'Px + q'x  s.t.  l <= A x <= u`` with dense arrays;
-rows with ``l == u`` are equalities and infinite bounds are allowed.  Backends
-keep their own workspace between calls (:meth:`Backend.solve` sets it up on the
-first call and only updates and warm-starts it afterwards) as long as the
-problem's shape does not change.
+rows with ``l == u`` are equalities and infinite bounds are allowed (``±inf``
+or ``±INF``; a row with both bounds infinite is free).  Backends keep their own
+workspace between calls (:meth:`Backend.solve` sets it up on the first call and
+only updates and warm-starts it afterwards) as long as the problem's shape does
+not change.  A backend never keeps a reference to the caller's arrays: the
+caller (the QP builder) may overwrite them in place for the next cycle.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +27,10 @@ Array = NDArray[np.float64]
 
 #: Finite stand-in for an infinite bound, for backends that want one.
 INF = 1e20
+
+
+class SolverNotAvailableError(ImportError):
+    """The requested backend is not installed (the message says what to install)."""
 
 
 @dataclass
@@ -57,10 +67,39 @@ class Problem:
         hr = None if self.hard_rows is None else self.hard_rows.copy()
         return Problem(self.P.copy(), self.q.copy(), self.A.copy(), self.l.copy(), self.u.copy(), hr)
 
+    def check(self) -> None:
+        """Raise ``ValueError`` when shapes disagree or data is not finite where it must be."""
+        n, m = self.n, self.m
+        if self.P.shape != (n, n) or self.q.shape != (n,) or self.A.shape != (m, n):
+            raise ValueError(f"QP shapes disagree: P {self.P.shape}, q {self.q.shape}, A {self.A.shape}")
+        if self.l.shape != (m,) or self.u.shape != (m,):
+            raise ValueError(f"QP bounds must have shape ({m},): l {self.l.shape}, u {self.u.shape}")
+        if not (np.all(np.isfinite(self.P)) and np.all(np.isfinite(self.q)) and np.all(np.isfinite(self.A))):
+            raise ValueError("QP data P, q, A must be finite")
+        if np.any(np.isnan(self.l)) or np.any(np.isnan(self.u)) or np.any(self.l > self.u):
+            raise ValueError("QP bounds must satisfy l <= u (no NaN)")
+
+    def equalities(self) -> NDArray[np.bool_]:
+        """Rows with ``l == u`` (finite)."""
+        return (self.l == self.u) & np.isfinite(self.u)
+
+    def free_rows(self) -> NDArray[np.bool_]:
+        """Rows with both bounds infinite (``|bound| >= INF``): no constraint at all."""
+        return (self.l <= -INF) & (self.u >= INF)
+
     def violation(self, x: Array) -> Array:
         """Per-row constraint violation ``max(l - Ax, Ax - u, 0)``."""
         ax = self.A @ x
         return np.maximum(np.maximum(self.l - ax, ax - self.u), 0.0)
+
+    def max_violation(self, x: Array, rows: NDArray[np.bool_] | None = None) -> float:
+        """Largest violation over ``rows`` (all rows by default); inf for a non-finite ``x``."""
+        if not np.all(np.isfinite(x)):
+            return float("inf")
+        v = self.violation(x)
+        if rows is not None:
+            v = v[rows]
+        return float(np.max(v)) if v.size else 0.0
 
     def objective(self, x: Array) -> float:
         return float(0.5 * x @ self.P @ x + self.q @ x)
@@ -94,13 +133,30 @@ class Solution:
     solve_time: float = 0.0
     extras: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def total_time(self) -> float:
+        """``build_time + solve_time`` [s] (what the safety filter's deadline applies to)."""
+        return self.build_time + self.solve_time
+
 
 class Backend(ABC):
-    """A QP solver behind the common interface."""
+    """A QP solver behind the common interface.
+
+    Class attributes describe the backend for the registry, the benchmark and
+    the agreement tests: ``tolerance`` is the absolute accuracy on our QP that
+    the backend promises with its default options, ``exact`` says whether it
+    returns a vertex of the active set (active-set / direct methods) rather than
+    an approximate interior or first-order point, and ``warm_start`` whether
+    consecutive solves reuse the previous one.
+    """
 
     name: str = "?"
     #: Absolute accuracy the backend promises on our QP (agreement tests use it).
     tolerance: float = 1e-6
+    #: True for active-set/direct solvers whose answer is exact up to rounding.
+    exact: bool = False
+    #: True when consecutive solves reuse the previous workspace/solution.
+    warm_start: bool = False
 
     def __init__(self, **options: Any) -> None:
         self.options = options
@@ -112,6 +168,11 @@ class Backend(ABC):
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget any workspace and warm start."""
 
+    def describe(self) -> str:
+        """One line naming the backend and its options (for tables and logs)."""
+        opts = ", ".join(f"{k}={v}" for k, v in sorted(self.options.items()))
+        return f"{self.name}({opts})" if opts else self.name
+
 
 def not_found(n: int, status: str, **kw: Any) -> Solution:
     """A 'no solution' result with NaNs, so nothing downstream mistakes it for a point."""
@@ -121,3 +182,30 @@ def not_found(n: int, status: str, **kw: Any) -> Solution:
 def timed() -> float:
     """Monotonic clock for solve timing [s]."""
     return time.perf_counter()
+
+
+@contextlib.contextmanager
+def silenced_c_stdout() -> Iterator[None]:
+    """Send file descriptor 1 to ``/dev/null`` for the block (C libraries that print).
+
+    OSQP 1.x prints "Polishing not needed - no active set detected at optimal
+    point" on every polished solve without active constraints, even with
+    ``verbose=False`` (osqp/osqp#785).  Use this around batches of solves
+    (benchmarks, tests); it is process-wide, so not inside a threaded control loop.
+    """
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stdout (captured): nothing to silence
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)

@@ -2,56 +2,138 @@
 
 from __future__ import annotations
 
+import math
+from time import perf_counter
 from typing import Any
 
 import daqp
 import numpy as np
 
-from solvers.base import INF, Backend, Problem, Solution, not_found, timed
+from solvers.base import Backend, Problem, Solution, not_found
 
-_EQUALITY = 5  # DAQP sense flag for an equality row
+#: DAQP sense flags (``daqp.solve`` docstring).
+SENSE_INEQUALITY = 0
+SENSE_EQUALITY = 5
+
+#: DAQP exit flags (https://darnstrom.github.io/daqp/parameters).
+EXITFLAGS: dict[int, str] = {
+    1: "optimal",
+    2: "soft optimal",
+    -1: "infeasible",
+    -2: "cycling",
+    -3: "unbounded",
+    -4: "iteration limit",
+    -5: "nonconvex",
+    -6: "initial working set overdetermined",
+    -7: "time limit",
+}
+
+#: Options the backend applies unless told otherwise: a primal tolerance well
+#: below the safety filter's 1e-6 hard-row tolerance (DAQP's default is 1e-6).
+DEFAULTS: dict[str, Any] = {"primal_tol": 1e-9}
 
 
 class DAQPBackend(Backend):
     """DAQP (Arnström et al.), exact up to its primal tolerance on small dense QPs.
 
-    The workspace (:class:`daqp.Model`) is set up once and afterwards updated in
-    place; the previous active set warm-starts the next cycle.  Options are DAQP
-    settings (``primal_tol``, ``iter_limit``, ...).
+    The workspace (:class:`daqp.Model`) is set up once on arrays the backend
+    owns; every later cycle copies the new data into those arrays and calls
+    ``update`` with only what changed (``H`` when the cost changed, ``sense``
+    only when the equality pattern changed), so DAQP keeps the previous
+    cycle's active set as its warm start.  A warm-started solve that fails is
+    retried once from a cold start before giving up.
+
+    Options are DAQP settings (``primal_tol``, ``iter_limit``, ``time_limit``, ...)
+    plus ``warm_start`` (default True; False resets the working set every cycle,
+    which the benchmark uses to show what the warm start buys).
     """
 
     name = "daqp"
     tolerance = 1e-7
+    exact = True
+    warm_start = True
 
     def __init__(self, **options: Any) -> None:
-        super().__init__(**options)
+        opts = dict(DEFAULTS)
+        opts.update(options)
+        super().__init__(**opts)
+        self.warm_start = bool(opts.pop("warm_start", True))
+        self._settings = opts
         self.reset()
 
     def reset(self) -> None:
         self._model: Any = None
         self._shape: tuple[int, int] | None = None
+        self.cold_retries = 0
 
-    def solve(self, problem: Problem) -> Solution:
-        t0 = timed()
-        A = np.ascontiguousarray(problem.A, dtype=float)
-        bu = np.minimum(problem.u, INF)
-        bl = np.maximum(problem.l, -INF)
-        sense = np.where(problem.l == problem.u, _EQUALITY, 0).astype(np.int32)
-        shape = (problem.m, problem.n)
-        H = np.ascontiguousarray(problem.P, dtype=float)
-        if self._model is None or self._shape != shape:
-            self._model = daqp.Model()
-            self._model.setup(H, problem.q.astype(float), A, bu, bl, sense)
-            for k, v in self.options.items():
-                self._model.settings[k] = v
-            self._shape = shape
+    # -- workspace --------------------------------------------------------------------------
+    def _setup(self, problem: Problem) -> int:
+        """Allocate the owned arrays, copy ``problem`` in and set up a new model."""
+        m, n = problem.m, problem.n
+        self._H = np.array(problem.P, dtype=float, order="C")
+        self._mv_H = memoryview(self._H)
+        self._f = np.array(problem.q, dtype=float)
+        self._A = np.array(problem.A, dtype=float, order="C")
+        self._bu = np.array(problem.u, dtype=float)
+        self._bl = np.array(problem.l, dtype=float)
+        self._eq = np.empty(m, dtype=bool)
+        np.equal(self._bl, self._bu, out=self._eq)
+        self._eq_key = self._eq.tobytes()
+        self._sense = np.where(self._eq, SENSE_EQUALITY, SENSE_INEQUALITY).astype(np.int32)
+        model = daqp.Model()
+        model.settings = dict(self._settings)
+        flag, _ = model.setup(self._H, self._f, self._A, self._bu, self._bl, self._sense)
+        self._model = model
+        self._shape = (m, n)
+        return int(flag)
+
+    def _update(self, problem: Problem) -> None:
+        """Copy the new data into the owned arrays; tell DAQP only what changed."""
+        H = self._H
+        if self._mv_H != memoryview(problem.P):
+            H[:] = problem.P
+            self._model.update(H=H)
+        self._f[:] = problem.q
+        self._A[:] = problem.A
+        self._bu[:] = problem.u
+        self._bl[:] = problem.l
+        eq = self._eq
+        np.equal(self._bl, self._bu, out=eq)
+        key = eq.tobytes()
+        if key != self._eq_key or not self.warm_start:  # equality rows changed: new sense, cold active set
+            self._eq_key = key
+            self._sense = np.where(eq, SENSE_EQUALITY, SENSE_INEQUALITY).astype(np.int32)
+            self._model.update(f=self._f, A=self._A, bupper=self._bu, blower=self._bl, sense=self._sense)
         else:
-            self._model.update(H=H, f=problem.q.astype(float), A=A, bupper=bu, blower=bl, sense=sense)
-        t1 = timed()
-        x, fval, exitflag, info = self._model.solve()
-        t2 = timed()
-        kw = {"iterations": int(info.get("iterations", 0)), "build_time": t1 - t0, "solve_time": t2 - t1}
-        if exitflag < 1 or x is None or not np.all(np.isfinite(x)):
-            return not_found(problem.n, f"exitflag {exitflag}", **kw)
-        return Solution(True, np.array(x), "optimal" if exitflag == 1 else f"exitflag {exitflag}",
-                        extras={"lam": np.array(info.get("lam", [])), "fval": fval}, **kw)
+            self._model.update(f=self._f, A=self._A, bupper=self._bu, blower=self._bl)
+
+    # -- solve ------------------------------------------------------------------------------
+    def solve(self, problem: Problem) -> Solution:
+        t0 = perf_counter()
+        retried = False
+        flag = 1
+        if self._model is None or self._shape != (problem.m, problem.n):
+            flag = self._setup(problem)
+        else:
+            try:
+                self._update(problem)
+            except (ValueError, TypeError, BufferError):  # non-contiguous or odd dtype: start afresh
+                flag = self._setup(problem)
+        t1 = perf_counter()
+        x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, {})
+        if exitflag < 1 or x is None or not math.isfinite(x @ x):
+            # a warm start can cycle or stall: one cold retry from the same data
+            retried = True
+            self.cold_retries += 1
+            flag = self._setup(problem)
+            x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, {})
+            if exitflag < 1 or x is None or not math.isfinite(x @ x):
+                t2 = perf_counter()
+                self.reset()
+                return not_found(problem.n, EXITFLAGS.get(int(exitflag), f"exitflag {exitflag}"),
+                                 iterations=int(info.get("iterations", 0)), build_time=t1 - t0, solve_time=t2 - t1,
+                                 extras={"exitflag": int(exitflag), "retried": True})
+        t2 = perf_counter()
+        return Solution(True, x, "optimal" if exitflag == 1 else EXITFLAGS.get(int(exitflag), f"exitflag {exitflag}"),
+                        info["iterations"], t1 - t0, t2 - t1,
+                        {"lam": info["lam"], "fval": fval, "exitflag": exitflag, "retried": retried})

@@ -2,13 +2,32 @@
 
 from __future__ import annotations
 
+from time import perf_counter
 from typing import Any
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from solvers.base import INF, Backend, Problem, Solution, not_found, timed
+from solvers.base import INF, Backend, Problem, Solution, not_found
+
+#: OSQP status values (osqp >= 1.0, ``osqp.SolverStatus``).
+SOLVED, SOLVED_INACCURATE = 1, 2
+
+#: Options applied unless told otherwise.  OSQP's own defaults are eps 1e-3 and
+#: no polishing, which is 1e-2-accurate on our QP (see the benchmark); these are
+#: the tight settings that make it comparable with the exact solvers.
+DEFAULTS: dict[str, Any] = {
+    "eps_abs": 1e-7,
+    "eps_rel": 1e-7,
+    "polishing": True,
+    "max_iter": 4000,
+    "verbose": False,
+    "warm_starting": True,
+}
+
+#: Options that belong to this wrapper, not to OSQP.
+WRAPPER_OPTIONS = ("accept_inaccurate",)
 
 
 class OSQPBackend(Backend):
@@ -16,63 +35,106 @@ class OSQPBackend(Backend):
 
     The sparsity pattern is taken dense (every entry stored, zeros included) so
     that any later matrix values fit the same pattern and ``update(Px=, Ax=)``
-    never needs a new setup.  Options: ``eps_abs``, ``eps_rel``, ``polishing``,
-    ``max_iter``, ``time_limit`` and any other OSQP setting.
+    never needs a new setup.  The new values are gathered into arrays the
+    backend owns (no reference to the caller's arrays is kept).  Warm start is
+    explicit: each solve starts from the last *accepted* primal-dual pair, so
+    a failed solve never seeds the next cycle.
+
+    Options: ``eps_abs``, ``eps_rel``, ``polishing``, ``max_iter``,
+    ``time_limit`` [s], ``warm_starting`` and any other OSQP setting, plus
+    ``accept_inaccurate`` (default False: "solved inaccurate" is not found).
+
+    Quirks (osqp 1.1): with polishing on, a solve whose optimum has no active
+    constraint prints "Polishing not needed ..." to stdout even when
+    ``verbose=False`` (osqp/osqp#785; wrap batches in
+    :func:`solvers.base.silenced_c_stdout`); a polished point can be accepted
+    outside the requested tolerance (osqp/osqp#790), which is one reason the
+    safety filter re-checks the hard rows of every answer.
     """
 
     name = "osqp"
     tolerance = 1e-4
+    exact = False
+    warm_start = True
 
     def __init__(self, **options: Any) -> None:
-        defaults = {"eps_abs": 1e-7, "eps_rel": 1e-7, "polishing": True, "max_iter": 4000, "verbose": False}
-        defaults.update(options)
-        if "polish" in defaults:  # accept the pre-1.0 name
-            defaults["polishing"] = bool(defaults.pop("polish"))
-        super().__init__(**defaults)
-        self.tolerance = max(10 * float(defaults["eps_abs"]), 1e-6) if defaults.get("polishing") else 1e-4
+        opts = dict(DEFAULTS)
+        if "polish" in options:  # accept the pre-1.0 names
+            options = dict(options)
+            options["polishing"] = bool(options.pop("polish"))
+        if "warm_start" in options:
+            options = dict(options)
+            options["warm_starting"] = bool(options.pop("warm_start"))
+        opts.update(options)
+        super().__init__(**opts)
+        self.accept_inaccurate = bool(opts.get("accept_inaccurate", False))
+        self.warm_start = bool(opts["warm_starting"])
+        self._settings = {k: v for k, v in opts.items() if k not in WRAPPER_OPTIONS}
+        # promised accuracy on our QP: polishing makes the tight setting exact-ish
+        self.tolerance = max(100 * float(opts["eps_abs"]), 1e-6) if opts.get("polishing") else 1e-2
         self.reset()
 
     def reset(self) -> None:
         self._solver: osqp.OSQP | None = None
         self._shape: tuple[int, int] | None = None
+        self._x_good: np.ndarray | None = None
+        self._y_good: np.ndarray | None = None
 
-    @staticmethod
-    def _dense_csc(m: np.ndarray) -> sp.csc_matrix:
-        """Every entry stored (zeros too), column-major: data order is ``m.flatten('F')``."""
-        rows, cols = m.shape
-        indptr = np.arange(0, rows * cols + 1, rows)
-        indices = np.tile(np.arange(rows), cols)
-        return sp.csc_matrix((m.flatten(order="F"), indices, indptr), shape=m.shape)
+    def _setup(self, problem: Problem) -> None:
+        m, n = problem.m, problem.n
+        # upper triangle of P, column by column (CSC): column j holds rows 0..j
+        p_indptr = np.concatenate([[0], np.cumsum(np.arange(1, n + 1))]).astype(np.int64)
+        p_rows = np.concatenate([np.arange(j + 1) for j in range(n)]).astype(np.int64)
+        p_cols = np.concatenate([np.full(j + 1, j) for j in range(n)]).astype(np.int64)
+        self._p_take = p_rows * n + p_cols  # flat C-order index into P
+        # every entry of A, column-major
+        a_indptr = np.arange(0, m * n + 1, m, dtype=np.int64)
+        a_rows = np.tile(np.arange(m, dtype=np.int64), n)
+        a_cols = np.repeat(np.arange(n, dtype=np.int64), m)
+        self._a_take = a_rows * n + a_cols
+        self._Px = np.empty(self._p_take.size)
+        self._Ax = np.empty(self._a_take.size)
+        self._q, self._l, self._u = np.empty(n), np.empty(m), np.empty(m)
+        self._inf = float(osqp.OSQP().constant("OSQP_INFTY"))
+        self._gather(problem)
+        solver = osqp.OSQP()
+        solver.setup(P=sp.csc_matrix((self._Px.copy(), p_rows, p_indptr), shape=(n, n)), q=self._q.copy(),
+                     A=sp.csc_matrix((self._Ax.copy(), a_rows, a_indptr), shape=(m, n)),
+                     l=self._l.copy(), u=self._u.copy(), **self._settings)
+        self._solver = solver
+        self._shape = (m, n)
 
-    @staticmethod
-    def _upper_pattern(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Full upper-triangle CSC pattern: column j holds rows 0..j."""
-        indptr = np.concatenate([[0], np.cumsum(np.arange(1, n + 1))])
-        indices = np.concatenate([np.arange(j + 1) for j in range(n)])
-        cols = np.concatenate([np.full(j + 1, j) for j in range(n)])
-        return indptr, indices, cols
+    def _gather(self, problem: Problem) -> None:
+        """Copy this cycle's data into the owned arrays (P upper triangle, A column-major)."""
+        np.take(np.ascontiguousarray(problem.P).reshape(-1), self._p_take, out=self._Px)
+        np.take(np.ascontiguousarray(problem.A).reshape(-1), self._a_take, out=self._Ax)
+        self._q[:] = problem.q
+        # bounds at or beyond our INF are infinite: OSQP must see its own infinity
+        # (OSQP_INFTY = 1e30), or it takes 1e20 for a finite bound and mis-sets rho
+        np.copyto(self._l, problem.l)
+        np.copyto(self._u, problem.u)
+        self._l[self._l <= -INF] = -self._inf
+        self._u[self._u >= INF] = self._inf
 
     def solve(self, problem: Problem) -> Solution:
-        t0 = timed()
-        l = np.maximum(problem.l, -INF)
-        u = np.minimum(problem.u, INF)
-        shape = (problem.m, problem.n)
-        if self._solver is None or self._shape != shape:
-            indptr, indices, cols = self._upper_pattern(problem.n)
-            self._p_rows, self._p_cols = indices, cols
-            p_csc = sp.csc_matrix((problem.P[indices, cols], indices, indptr), shape=(problem.n, problem.n))
-            self._solver = osqp.OSQP()
-            self._solver.setup(P=p_csc, q=problem.q, A=self._dense_csc(problem.A), l=l, u=u, **self.options)
-            self._shape = shape
+        t0 = perf_counter()
+        if self._solver is None or self._shape != (problem.m, problem.n):
+            self._setup(problem)
         else:
-            self._solver.update(q=problem.q, l=l, u=u, Px=problem.P[self._p_rows, self._p_cols],
-                                Ax=problem.A.flatten(order="F"))
-        t1 = timed()
-        res = self._solver.solve()
-        t2 = timed()
-        status = str(res.info.status)
-        ok = res.info.status_val in (1, 2)  # solved, solved inaccurate
-        kw = {"iterations": int(res.info.iter), "build_time": t1 - t0, "solve_time": t2 - t1}
+            self._gather(problem)
+            self._solver.update(q=self._q, l=self._l, u=self._u, Px=self._Px, Ax=self._Ax)
+        if self.warm_start and self._x_good is not None:
+            self._solver.warm_start(x=self._x_good, y=self._y_good)
+        t1 = perf_counter()
+        res = self._solver.solve(raise_error=False)
+        t2 = perf_counter()
+        info = res.info
+        kw = {"iterations": int(info.iter), "build_time": t1 - t0, "solve_time": t2 - t1}
+        ok = info.status_val == SOLVED or (self.accept_inaccurate and info.status_val == SOLVED_INACCURATE)
         if not ok or res.x is None or not np.all(np.isfinite(res.x)):
-            return not_found(problem.n, status, **kw)
-        return Solution(True, np.array(res.x), status, extras={"y": np.array(res.y), "status_val": res.info.status_val}, **kw)
+            self._x_good = self._y_good = None  # next cycle starts cold
+            return not_found(problem.n, str(info.status), extras={"status_val": info.status_val}, **kw)
+        x, y = np.array(res.x), np.array(res.y)
+        self._x_good, self._y_good = x, y
+        return Solution(True, x, str(info.status),
+                        extras={"y": y, "status_val": info.status_val, "status_polish": info.status_polish}, **kw)

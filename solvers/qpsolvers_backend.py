@@ -1,0 +1,190 @@
+"""qpsolvers backend: any QP solver qpsolvers knows, by name (comparison, other solvers).
+
+``get_backend("qpsolvers", solver="clarabel")`` or, for each solver installed
+on this machine, the registry entry ``"qpsolvers:<name>"``.  Each solve
+converts the problem to qpsolvers' form (``G x <= h``, ``A x = b``; free rows
+dropped) and calls :func:`qpsolvers.solve_problem`; the previous answer is
+passed as ``initvals`` (warm start) unless ``warm_start=False``.
+"""
+
+from __future__ import annotations
+
+from time import perf_counter
+from typing import Any
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as sp
+
+from solvers.base import INF, Backend, Problem, Solution, SolverNotAvailableError, not_found
+
+#: qpsolvers solver name -> pip requirement (for the "not installed" message).
+PIP_NAMES: dict[str, str] = {
+    "clarabel": "clarabel",
+    "copt": "coptpy",
+    "cvxopt": "cvxopt",
+    "daqp": "daqp",
+    "ecos": "ecos",
+    "gurobi": "gurobipy",
+    "highs": "highspy",
+    "hpipm": "hpipm_python",
+    "jaxopt_osqp": "jaxopt",
+    "kvxopt": "kvxopt",
+    "mosek": "mosek",
+    "osqp": "osqp",
+    "piqp": "piqp",
+    "proxqp": "proxsuite",
+    "qpalm": "qpalm",
+    "qpax": "qpax",
+    "qpoases": "qpoases",
+    "qpswift": "qpSWIFT",
+    "quadprog": "quadprog",
+    "scs": "scs",
+    "sip": "sip-python",
+}
+
+#: Settings that make a solver as exact as it goes, for ``tight=True``.
+TIGHT: dict[str, dict[str, Any]] = {
+    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+    "osqp": {"eps_abs": 1e-7, "eps_rel": 1e-7, "polish": True, "max_iter": 20000},
+    "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 100000},
+    "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
+    "proxqp": {"eps_abs": 1e-10},
+    "highs": {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
+    "daqp": {"primal_tol": 1e-10},
+}
+
+#: What each solver promises on our QP with its default settings (absolute, on x).
+#: First-order methods (osqp, scs) stop at 1e-3-ish residuals; interior-point
+#: and active-set solvers are accurate to about their tolerances.
+DEFAULT_TOLERANCE: dict[str, float] = {
+    "clarabel": 1e-6,
+    "cvxopt": 1e-5,
+    "daqp": 1e-7,
+    "ecos": 1e-6,
+    "highs": 1e-6,
+    "osqp": 1e-1,
+    "piqp": 1e-6,
+    "proxqp": 1e-5,
+    "quadprog": 1e-8,
+    "scs": 1e-1,
+}
+
+#: Solvers that return an active-set (exact up to rounding) answer.
+EXACT = frozenset({"daqp", "quadprog", "qpoases", "highs"})
+
+
+def installed() -> list[str]:
+    """qpsolvers backends importable on this machine."""
+    return sorted(qpsolvers.available_solvers)
+
+
+def missing_message(solver: str) -> str:
+    pkg = PIP_NAMES.get(solver, f"qpsolvers[{solver}]")
+    return (f"qpsolvers backend {solver!r} is not installed; install it with: pip install {pkg} "
+            f"(installed: {', '.join(installed()) or 'none'})")
+
+
+class QpsolversBackend(Backend):
+    """Any qpsolvers solver behind our interface.
+
+    Parameters
+    ----------
+    solver
+        qpsolvers solver name (see :func:`installed`).
+    warm_start
+        Pass the previous cycle's answer as ``initvals`` (default True).
+    tight
+        Apply :data:`TIGHT` settings for this solver (default False: its own defaults).
+    **settings
+        Forwarded to the solver through :func:`qpsolvers.solve_problem`.
+    """
+
+    name = "qpsolvers"
+    exact = False
+    default_solver: str | None = None
+
+    def __init__(self, solver: str | None = None, warm_start: bool = True, tight: bool = False,
+                 **settings: Any) -> None:
+        solver = solver or self.default_solver
+        if solver is None:
+            raise ValueError(f"qpsolvers backend needs solver=<name>; installed: {', '.join(installed())}")
+        if solver not in qpsolvers.available_solvers:
+            raise SolverNotAvailableError(missing_message(solver))
+        opts: dict[str, Any] = dict(TIGHT.get(solver, {})) if tight else {}
+        opts.update(settings)
+        super().__init__(solver=solver, warm_start=warm_start, tight=tight, **settings)
+        self.solver = solver
+        self.settings = opts
+        self.warm_start = bool(warm_start)
+        self.sparse = solver in qpsolvers.sparse_solvers and solver not in qpsolvers.dense_solvers
+        self.exact = solver in EXACT
+        self.tolerance = 1e-6 if tight else DEFAULT_TOLERANCE.get(solver, 1e-4)
+        self.name = f"qpsolvers:{solver}"
+        self.reset()
+
+    def reset(self) -> None:
+        self._x_prev: np.ndarray | None = None
+
+    def to_qpsolvers(self, problem: Problem) -> qpsolvers.Problem:
+        """The same QP as a :class:`qpsolvers.Problem` (``G x <= h``, ``A x = b``)."""
+        l, u, A = problem.l, problem.u, problem.A
+        eq = (l == u) & (np.abs(u) < INF)
+        up = ~eq & (u < INF)
+        lo = ~eq & (l > -INF)
+        G = np.vstack([A[up], -A[lo]])
+        h = np.concatenate([u[up], -l[lo]])
+        P = 0.5 * (problem.P + problem.P.T)
+        Ae, be = (A[eq], u[eq]) if np.any(eq) else (None, None)
+        if not G.shape[0]:
+            G, h = None, None
+        if self.sparse:
+            P = sp.csc_matrix(P)
+            G = None if G is None else sp.csc_matrix(G)
+            Ae = None if Ae is None else sp.csc_matrix(Ae)
+        return qpsolvers.Problem(P, np.array(problem.q, dtype=float), G, h, Ae, be)
+
+    def solve(self, problem: Problem) -> Solution:
+        t0 = perf_counter()
+        qp = self.to_qpsolvers(problem)
+        init = self._x_prev if self.warm_start and self._x_prev is not None else None
+        t1 = perf_counter()
+        try:
+            sol = qpsolvers.solve_problem(qp, solver=self.solver, initvals=init, **self.settings)
+        except Exception as e:  # solver-specific errors (ValueError, solver exceptions)
+            self._x_prev = None
+            return not_found(problem.n, f"{type(e).__name__}: {e}", build_time=t1 - t0,
+                             solve_time=perf_counter() - t1)
+        t2 = perf_counter()
+        kw = {"build_time": t1 - t0, "solve_time": t2 - t1}
+        iters = _iterations(sol.extras)
+        if not sol.found or sol.x is None or not np.all(np.isfinite(sol.x)):
+            self._x_prev = None
+            return not_found(problem.n, "not found", iterations=iters, extras={"qpsolvers": sol.extras}, **kw)
+        x = np.array(sol.x, dtype=float)
+        self._x_prev = x
+        return Solution(True, x, "optimal", iterations=iters,
+                        extras={"y": sol.y, "z": sol.z, "obj": sol.obj}, **kw)
+
+
+def _iterations(extras: dict[str, Any]) -> int:
+    """Best effort: the iteration count out of a solver's ``extras``."""
+    for key in ("iterations", "iter", "num_iters", "iter_count", "simplex_iteration_count"):
+        v = extras.get(key)
+        if isinstance(v, (int, np.integer)):
+            return int(v)
+    info = extras.get("info")
+    for key in ("iter", "iterations"):
+        v = getattr(info, key, None)
+        if isinstance(v, (int, np.integer)):
+            return int(v)
+    return 0
+
+
+def backend_class(solver: str) -> type[QpsolversBackend]:
+    """A registry class for ``"qpsolvers:<solver>"`` (the solver fixed by default)."""
+    cls = type(f"Qpsolvers_{solver}", (QpsolversBackend,), {"default_solver": solver, "name": f"qpsolvers:{solver}",
+                                                            "exact": solver in EXACT,
+                                                            "tolerance": DEFAULT_TOLERANCE.get(solver, 1e-4),
+                                                            "__module__": __name__})
+    return cls
