@@ -1,0 +1,386 @@
+"""Reference model of the per-cycle QP, written in cvxpy from the mathematics.
+
+This is the safety filter's QP stated the way DESIGN.md states it, in physical
+quantities, without the matrix builder (:class:`walker_qp.safety_filter.QPBuilder`)
+or its helpers: it exists to check the builder, to be the exact reference of
+the solver benchmark and agreement tests, and for sweeps.
+
+Decision: ``u = (v_x, v_y, Omega)`` (base frame, next cycle) and the tunnel
+slack ``s`` (2, N).  Cost::
+
+    1/2 (u - u_ref)' W (u - u_ref) + 1/2 rho ramp |s|^2 + 1/2 lambda |u - u_prev|^2
+
+Constraints:
+
+* wheel box (hard, always): ``-w_max <= T(alpha) u <= w_max``;
+* while the tunnel is on (inputs given and ``ramp > 0``), per world axis, with
+  the next world velocity ``v+ = R(psi) u_xy``:
+
+  - tunnel law (soft, thesis eqs 7.26-7.29):
+    ``M0 (v+ - v)/dt + b0 v+ + F_sup(v+) - F = s`` where
+    ``F_sup(v+) = b v+ + K (p + v+ dt - p*)`` with per-axis ``K``, ``b``;
+  - slip (hard, section 7.2.1.1): ``F_sup`` inside the regular N-gon inscribed
+    in the friction circle of radius ``F_max`` (80 N), one vertex at angle
+    ``-pi/N`` so that a face is normal to the world x axis (apothem
+    ``F_max cos(pi/N)``), written as "left of every edge".
+
+While the tunnel is off the slack only carries its cost, so ``s = 0``.
+
+Solving: CLARABEL at tight tolerances, then an *active-set refinement*: the
+rows whose multiplier is positive are made equalities, the rest dropped, and
+that equality-constrained QP's KKT system is solved directly (its data read
+off the cvxpy expressions by evaluation); rows are added or dropped until
+every dropped row holds and every kept row's multiplier is non-negative (the
+KKT conditions), so the answer is exact up to rounding.  On our badly scaled QP (tunnel-row gains of about
+1.3e4 N s/m against unit tracking weights) the interior-point answer alone is
+only good to about 1e-5 m/s; the refined one agrees with the exact active-set
+solvers to rounding.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+from numpy.typing import NDArray
+
+from walker_qp.config import WalkerConfig
+from walker_qp.safety_filter import TunnelInputs
+
+Array = NDArray[np.float64]
+
+#: CLARABEL settings of the reference solve.
+CLARABEL_TIGHT: dict[str, Any] = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
+                                  "tol_ktratio": 1e-8, "max_iter": 200}
+
+
+def polygon_vertices(radius: float, sides: int) -> Array:
+    """Counter-clockwise vertices (sides, 2) of the regular N-gon inscribed in the circle,
+    the first at angle ``-pi/N`` (so the first face is normal to +x)."""
+    ang = (2.0 * np.arange(sides) - 1.0) * math.pi / sides
+    return radius * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+
+
+@dataclass
+class ReferenceSolution:
+    """What the reference model says.
+
+    Attributes
+    ----------
+    u, s
+        Optimal twist (m/s, m/s, rad/s) and tunnel slack [N] (zero while off).
+    status
+        cvxpy status of the interior-point solve.
+    refined
+        True when the active-set refinement certified the point (KKT holds).
+    tunnel_on
+        Whether the tunnel rows were part of the model.
+    active_wheel, active_slip
+        Which hard rows are active at the optimum: wheel rows ``(+T u, -T u)``
+        (8,), slip polygon edges (N,) (all False while the tunnel is off).
+    objective
+        Optimal cost.
+    solve_time_s
+        Wall time of model construction and both solves.
+    """
+
+    u: Array
+    s: Array
+    status: str
+    refined: bool
+    tunnel_on: bool
+    active_wheel: NDArray[np.bool_]
+    active_slip: NDArray[np.bool_]
+    objective: float
+    solve_time_s: float
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def z(self) -> Array:
+        """``[u, s]``, the builder's decision vector."""
+        return np.concatenate([self.u, self.s])
+
+    @property
+    def any_hard_active(self) -> bool:
+        return bool(np.any(self.active_wheel) or np.any(self.active_slip))
+
+
+class _Model:
+    """The mathematics of one configuration as a parametrised cvxpy problem (DPP).
+
+    The cycle's inputs are :class:`cvxpy.Parameter` values, so consecutive
+    solves skip cvxpy's canonicalisation.  ``v+`` and ``p+ - p*`` are named
+    variables (``v_next``, ``spring_stretch``) bound by equalities, which keeps
+    every product a parameter times a variable.
+    """
+
+    def __init__(self, cfg: WalkerConfig, tunnel_on: bool) -> None:
+        q, lim, adm = cfg.qp, cfg.limits, cfg.admittance
+        dt = cfg.dt_s
+        self.tunnel_on = tunnel_on
+        self.u = u = cp.Variable(3, name="u")
+        self.s = s = cp.Variable(2, name="s")
+        par = self.par = {
+            "u_ref": cp.Parameter(3, name="u_ref"),
+            "u_prev": cp.Parameter(3, name="u_prev"),
+            "T": cp.Parameter((4, 3), name="T"),
+            "ramp": cp.Parameter(nonneg=True, name="ramp"),
+        }
+        w = np.array([q.weight_xy, q.weight_xy, q.weight_yaw])
+        cost = (0.5 * cp.sum(cp.multiply(w, cp.square(u - par["u_ref"])))
+                + 0.5 * q.slack_weight_rho * par["ramp"] * cp.sum_squares(s))
+        if q.smoothing > 0.0:
+            cost = cost + 0.5 * q.smoothing * cp.sum_squares(u - par["u_prev"])
+        self.objective = cost
+        # hard rows as "g(z) <= 0": wheel rows (+T u, -T u), then the slip edges
+        wheel = par["T"] @ u
+        w_max = lim.wheel_speed_max_mps
+        parts = [wheel - w_max, -wheel - w_max]
+        self.equalities: list[cp.Constraint] = []
+        self.variables = [u, s]
+        if tunnel_on:
+            for name in ("R", "K", "b", "p", "p_star", "v", "F"):
+                par[name] = cp.Parameter((2, 2) if name == "R" else 2, name=name)
+            v_next = cp.Variable(2, name="v_next")  # v+ = R(psi) u_xy, world frame
+            stretch = cp.Variable(2, name="spring_stretch")  # p+ - p* = p + v+ dt - p*
+            self.variables += [v_next, stretch]
+            f_sup = cp.multiply(par["b"], v_next) + cp.multiply(par["K"], stretch)  # eqs 7.28-7.29
+            accel = (v_next - par["v"]) / dt
+            self.equalities += [
+                v_next == par["R"] @ u[:2],
+                stretch == par["p"] + v_next * dt - par["p_star"],
+                # tunnel law (eqs 7.26-7.27), soft through the slack
+                adm.mass_kg * accel + adm.damping_ns_m * v_next + f_sup - par["F"] == s,
+            ]
+            a = polygon_vertices(lim.slip_force_max_n, lim.polygon_sides)
+            e = np.roll(a, -1, axis=0) - a  # edge j runs from vertex j to vertex j+1
+            # F_sup left of every edge:  e x (F_sup - a) >= 0
+            parts.append(-(cp.multiply(e[:, 0], f_sup[1] - a[:, 1]) - cp.multiply(e[:, 1], f_sup[0] - a[:, 0])))
+        self.hard = cp.hstack(parts)
+        self.hard_con = self.hard <= 0
+        self.problem = cp.Problem(cp.Minimize(cost), [*self.equalities, self.hard_con])
+        self.sizes = [int(v.size) for v in self.variables]
+
+    def set_inputs(self, u_ref: Array, u_prev: Array, t: Array, tunnel: TunnelInputs | None) -> None:
+        par = self.par
+        par["u_ref"].value = np.asarray(u_ref, dtype=float)
+        par["u_prev"].value = np.asarray(u_prev, dtype=float)
+        par["T"].value = np.asarray(t, dtype=float)
+        par["ramp"].value = float(tunnel.ramp) if self.tunnel_on and tunnel is not None else 1.0
+        if self.tunnel_on:
+            assert tunnel is not None
+            psi = float(tunnel.heading_rad)
+            par["R"].value = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]])
+            par["K"].value = np.asarray(tunnel.stiffness_n_m, dtype=float)
+            par["b"].value = np.asarray(tunnel.damping_ns_m, dtype=float)
+            par["p"].value = np.asarray(tunnel.position_m, dtype=float)
+            par["p_star"].value = np.asarray(tunnel.anchor_m, dtype=float)
+            par["v"].value = np.asarray(tunnel.velocity_mps, dtype=float)
+            par["F"].value = np.asarray(tunnel.force_n, dtype=float)
+
+    # -- values at a given point (all variables stacked) -------------------------------------
+    def assign(self, z: Array) -> None:
+        k = 0
+        for v, n in zip(self.variables, self.sizes, strict=True):
+            v.value = np.array(z[k : k + n], dtype=float)
+            k += n
+
+    def stacked(self) -> Array:
+        return np.concatenate([np.asarray(v.value, dtype=float).reshape(-1) for v in self.variables])
+
+    def affine_rows(self) -> tuple[Array, Array, Array, Array]:
+        """``(E, e0, G, g0)``: equalities ``E z + e0 = 0`` and hard rows ``G z + g0 <= 0``.
+
+        Read off the cvxpy expressions by evaluating them at 0 and at unit
+        vectors (exact for affine expressions up to rounding).
+        """
+        nz = sum(self.sizes)
+        exprs = [c.expr for c in self.equalities]
+        m_eq = sum(int(e.size) for e in exprs)
+
+        def values() -> Array:
+            parts = [np.asarray(e.value, dtype=float).reshape(-1) for e in exprs]
+            parts.append(np.asarray(self.hard.value, dtype=float).reshape(-1))
+            return np.concatenate(parts)
+
+        z = np.zeros(nz)
+        self.assign(z)
+        c0 = values()
+        cols = np.empty((c0.size, nz))
+        for j in range(nz):
+            z[j] = 1.0
+            self.assign(z)
+            cols[:, j] = values() - c0
+            z[j] = 0.0
+        return cols[:m_eq], c0[:m_eq], cols[m_eq:], c0[m_eq:]
+
+    def quadratic(self) -> tuple[Array, Array]:
+        """``(H, g)`` with ``cost(z) = 1/2 z'Hz + g'z + const`` (evaluations of the cost).
+
+        The cost involves ``u`` and ``s`` only (the named auxiliaries enter
+        through the equalities), so only those 5 coordinates are probed.
+        """
+        nz = sum(self.sizes)
+        f, u, s = self.objective, self.u, self.s
+        assert {v.id for v in f.variables()} <= {u.id, s.id}
+        for v, n in zip(self.variables[2:], self.sizes[2:], strict=True):
+            v.value = np.zeros(n)
+
+        def at(z: Array) -> float:
+            u.value, s.value = z[:3], z[3:5]
+            return float(f.value)
+
+        z = np.zeros(5)
+        f0 = at(z)
+        fp, fm = np.empty(5), np.empty(5)
+        for i in range(5):
+            z[i] = 1.0
+            fp[i] = at(z)
+            z[i] = -1.0
+            fm[i] = at(z)
+            z[i] = 0.0
+        H, g = np.zeros((nz, nz)), np.zeros(nz)
+        g[:5] = 0.5 * (fp - fm)
+        H[range(5), range(5)] = fp + fm - 2.0 * f0
+        for i in range(5):
+            for j in range(i + 1, 5):
+                z[i] = z[j] = 1.0
+                H[i, j] = H[j, i] = at(z) - fp[i] - fp[j] + f0
+                z[i] = z[j] = 0.0
+        return H, g
+
+
+def refine_active_set(H: Array, g: Array, E: Array, e0: Array, G: Array, g0: Array, active: list[int],
+                      row_tol: float = 1e-9, max_rounds: int = 20) -> tuple[Array | None, list[int], int]:
+    """Primal active-set iterations on ``min 1/2 z'Hz + g'z, E z + e0 = 0, G z + g0 <= 0``.
+
+    Starts from ``active`` (the interior-point solver's guess) and stops at a
+    KKT point: every dropped row holds (``<= row_tol`` relative) and every kept
+    row's multiplier is ``>= 0``.  Returns ``(z or None, active, rounds)``.
+    """
+    act = sorted(set(active))
+    scale = np.maximum(1.0, np.abs(g0))
+    for rounds in range(1, max_rounds + 1):
+        C = np.vstack([E, G[act]]) if act else E
+        d = np.concatenate([-e0, -g0[act]]) if act else -e0
+        m = C.shape[0]
+        K = np.block([[H, C.T], [C, np.zeros((m, m))]])
+        rhs = np.concatenate([-g, d])
+        try:
+            sol = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:
+            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+        # one step of iterative refinement against rounding in the badly scaled KKT matrix
+        sol = sol + np.linalg.lstsq(K, rhs - K @ sol, rcond=None)[0]
+        z, y = sol[: H.shape[0]], sol[H.shape[0] + E.shape[0] :]
+        rows = (G @ z + g0) / scale
+        inactive = np.setdiff1d(np.arange(G.shape[0]), act)
+        viol = inactive[rows[inactive] > row_tol] if inactive.size else inactive
+        ysc = max(1.0, float(np.max(np.abs(y)))) if y.size else 1.0
+        neg = [act[j] for j in range(len(act)) if y[j] < -1e-9 * ysc]
+        if viol.size == 0 and not neg:
+            return z, act, rounds
+        if viol.size:  # add the most violated row
+            act = sorted({*act, int(viol[np.argmax(rows[viol])])})
+        else:  # drop the most negative multiplier
+            act.remove(act[int(np.argmin(y))])
+    return None, act, max_rounds
+
+
+class ReferenceQP:
+    """The reference model for one configuration.
+
+    Parameters
+    ----------
+    cfg
+        Walker configuration (weights, limits, admittance, rate).
+    refine
+        Run the active-set refinement (default True).
+    settings
+        CLARABEL settings (default :data:`CLARABEL_TIGHT`).
+    """
+
+    def __init__(self, cfg: WalkerConfig, refine: bool = True, settings: dict[str, Any] | None = None) -> None:
+        self.cfg = cfg
+        self.refine = refine
+        self.settings = dict(CLARABEL_TIGHT if settings is None else settings)
+        self._models: dict[bool, _Model] = {}
+
+    def model(self, tunnel_on: bool) -> _Model:
+        if tunnel_on not in self._models:
+            self._models[tunnel_on] = _Model(self.cfg, tunnel_on)
+        return self._models[tunnel_on]
+
+    def solve(self, u_ref: Array, u_prev: Array, t: Array, tunnel: TunnelInputs | None) -> ReferenceSolution:
+        """Solve this cycle's QP (same inputs as :meth:`QPBuilder.build`).
+
+        Raises
+        ------
+        RuntimeError
+            If CLARABEL does not report a (possibly inaccurate) optimum: the
+            QP is infeasible or the solver failed, and a reference must not guess.
+        """
+        t0 = time.perf_counter()
+        mdl = self.model(tunnel is not None and tunnel.ramp > 0.0)
+        mdl.set_inputs(u_ref, u_prev, t, tunnel)
+        prob = mdl.problem
+        with warnings.catch_warnings():  # "solution may be inaccurate": the refinement below is the judge
+            warnings.simplefilter("ignore", UserWarning)
+            prob.solve(solver=cp.CLARABEL, **self.settings)
+        if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or mdl.u.value is None:
+            raise RuntimeError(f"reference QP not solved: {prob.status}")
+        status = str(prob.status)
+        duals = np.asarray(mdl.hard_con.dual_value, dtype=float).reshape(-1)
+        scale = max(1.0, float(np.max(duals)))
+        active = [int(i) for i in np.flatnonzero(duals > 1e-7 * scale)]
+        z = mdl.stacked()
+        refined, rounds = False, 0
+        if self.refine:
+            E, e0, G, g0 = mdl.affine_rows()
+            H, g = mdl.quadratic()
+            zr, act, rounds = refine_active_set(H, g, E, e0, G, g0, active)
+            if zr is not None:
+                z, active, refined = zr, act, True
+        mdl.assign(z)
+        obj = float(mdl.objective.value)
+        u, s = z[:3].copy(), (z[3:5].copy() if mdl.tunnel_on else np.zeros(2))
+        mask = np.zeros(8 + self.cfg.limits.polygon_sides, dtype=bool)
+        mask[active] = True
+        return ReferenceSolution(u, s, status, refined, mdl.tunnel_on, mask[:8], mask[8:], obj,
+                                 time.perf_counter() - t0, {"refine_rounds": rounds})
+
+    def objective_at(self, z: Array, u_ref: Array, u_prev: Array, t: Array,
+                     tunnel: TunnelInputs | None) -> tuple[float, float]:
+        """Reference cost and largest constraint violation at a solver's ``z = [u, s]``.
+
+        Lets a test certify a solver's point against the mathematics: feasible
+        here and no costlier than the reference optimum means optimal.  The
+        violation is in the rows' own units (m/s for wheels, N for the tunnel
+        law, N times the polygon edge length for the slip edges).
+        """
+        mdl = self.model(tunnel is not None and tunnel.ramp > 0.0)
+        mdl.set_inputs(u_ref, u_prev, t, tunnel)
+        zz = np.zeros(sum(mdl.sizes))
+        zz[:5] = np.asarray(z[:5], dtype=float)
+        if mdl.tunnel_on:  # the named auxiliaries follow from u
+            assert tunnel is not None
+            psi = float(tunnel.heading_rad)
+            v_next = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]]) @ zz[:2]
+            zz[5:7] = v_next
+            zz[7:9] = np.asarray(tunnel.position_m) + v_next * self.cfg.dt_s - np.asarray(tunnel.anchor_m)
+        mdl.assign(zz)
+        viol = max(0.0, float(np.max(np.asarray(mdl.hard.value))))
+        for c in mdl.equalities:
+            viol = max(viol, float(np.max(np.abs(np.asarray(c.expr.value)))))
+        return float(mdl.objective.value), viol
+
+
+def reference_solve(cfg: WalkerConfig, u_ref: Array, u_prev: Array, t: Array,
+                    tunnel: TunnelInputs | None) -> ReferenceSolution:
+    """One-shot :meth:`ReferenceQP.solve`."""
+    return ReferenceQP(cfg).solve(u_ref, u_prev, t, tunnel)
