@@ -39,7 +39,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trigger", choices=("sgc", "safety_zone", "none"), help="fall trigger (default: config)")
     p.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     p.add_argument("--realtime", action="store_true", help="pace the loop at the control rate (wall clock)")
-    p.add_argument("--can", metavar="INTERFACE:CHANNEL", help="CAN bus, e.g. socketcan:can0 or virtual:walker0")
+    p.add_argument("--can", metavar="INTERFACE:CHANNEL",
+                   help="CAN bus: socketcan:can0, pcan:PCAN_USBBUS1, kvaser:0, slcan:/dev/ttyACM0@115200, virtual:walker0 "
+                        "(any python-can interface); 'auto[:SECTION]' = python-can's own config (CAN_* env, ~/.canrc); "
+                        "'none' = in-memory simulator (default: the [can] config, else the simulated walker on a virtual bus)")
+    p.add_argument("--backend", choices=("can", "memory"), default="can",
+                   help="'can' (default): the walker over CAN (simulated node on a virtual bus unless --can names hardware); "
+                        "'memory': the in-memory simulator, no bus")
+    p.add_argument("--bitrate", type=int, help="CAN bitrate [bit/s] (default: config can.bitrate, 1000000)")
+    p.add_argument("--can-opt", action="append", metavar="KEY=VALUE", help="extra python-can bus argument (repeatable)")
+    p.add_argument("--can-log", type=Path, help="CAN traffic log; .log (candump), .asc or .blf by suffix "
+                                                "(default: next to the cycle log, <name>.can.log)")
+    p.add_argument("--no-can-log", action="store_true", help="do not record the CAN traffic")
+    p.add_argument("--sim-node", action="store_true",
+                   help="also run the simulated walker node on the named bus (e.g. --can socketcan:vcan0 --sim-node)")
     p.add_argument("--log", type=Path, help="cycle log path (default: runs/walker-<time>.mcap)")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write the ch. 7-8 figures as PNG into DIR")
     p.add_argument("--json", action="store_true", help="print one JSON object with the run's figures")
@@ -81,16 +94,33 @@ def check_stability(cfg: WalkerConfig) -> list[str]:
 
 
 def make_backend(args: argparse.Namespace, cfg: WalkerConfig, scenario: Any) -> WalkerBackend:
-    """The in-memory simulator, or the CAN layer when ``--can`` names a bus."""
+    """The walker behind the loop.
+
+    The bus ``--can`` (or the ``[can]`` config) names; with none named, the
+    simulated walker node on a ``virtual`` bus (same frames, codec and watchdogs
+    as hardware).  ``--backend memory`` or ``--can none``: the in-memory
+    simulator, no bus.
+    """
     from sim.backend import InMemoryBackend
 
-    if args.can:
-        try:
-            from hw.backend import make_can_backend
-        except ImportError as e:
-            raise WalkerError(f"--can needs the CAN layer (hw.backend): {e}") from e
-        return make_can_backend(args.can, cfg, scenario, seed=args.seed)
-    return InMemoryBackend(cfg, scenario, seed=args.seed)
+    can_arg = getattr(args, "can", None)
+    if getattr(args, "backend", "can") == "memory" or (can_arg or "").strip().lower() in ("none", "memory"):
+        return InMemoryBackend(cfg, scenario, seed=args.seed)
+    try:
+        from hw.backend import make_can_backend
+        from hw.bus import parse_options
+        from sim.can_node import node_factory
+    except ImportError as e:
+        raise WalkerError(f"the CAN layer (hw.backend) is not available: {e}; use --backend memory") from e
+    can_log = None
+    if cfg.can.log and not getattr(args, "no_can_log", False):
+        can_log = (getattr(args, "can_log", None) or cfg.can.log_path
+                   or (args.log.with_suffix(".can.log") if args.log else
+                       Path("runs") / f"walker-{time.strftime('%Y%m%d-%H%M%S')}.can.log"))
+    return make_can_backend(can_arg, cfg, scenario, seed=args.seed, realtime=bool(args.realtime), log_path=can_log,
+                            bitrate=getattr(args, "bitrate", None), options=parse_options(getattr(args, "can_opt", None)),
+                            node_factory=node_factory(cfg, scenario, args.seed),
+                            sim_node=True if getattr(args, "sim_node", False) else None)
 
 
 def run_loop(
@@ -137,7 +167,7 @@ def run_loop(
             if keep_records:
                 records.append(rec)
             meas = backend.step(cmd)
-            if realtime:
+            if realtime and not getattr(backend, "paces_itself", False):  # a CAN backend paces by its SYNC deadlines
                 now = time.perf_counter()
                 if now < t_next:
                     time.sleep(t_next - now)

@@ -1,0 +1,594 @@
+"""The walker on a CAN bus: :class:`CanBackend` and :func:`make_can_backend`.
+
+One control cycle on the bus (CANopen synchronous PDOs)::
+
+    controller ──RPDO1 x4 (controlword, target velocity), Controller_Status──▶ drives
+      (--realtime: sleep to the absolute deadline)
+    controller ──SYNC──▶ drives actuate the RPDOs, sample; drives ──TPDO1 x4──▶
+                         F/T sensor samples;             sensor ──FT_TPDO1/2──▶
+    controller waits for this cycle's frames (``can.rx_timeout_s``; with
+    --realtime at most half a period), checks the watchdogs -> Measurement
+
+Start-up (:meth:`CanBackend.reset`): NMT start every node, optional F/T tare
+with the drives disabled, the CiA 402 enable sequence (shutdown -> switch on ->
+enable operation) until every drive reports 'operation enabled', then the
+watchdogs are armed.  Exit (:meth:`CanBackend.close`, also on Ctrl-C and on an
+exception in the loop): a ramp from the last command to rest within
+``control.decel_mps2``, ``can.stop_cycles`` cycles of zero velocity with the
+halt bit, NMT stop to every node.
+
+Without hardware the same code runs against :class:`sim.can_node.SimCanNode` on
+a ``virtual`` bus (or any other bus with ``--sim-node``); the node is built by
+the caller (``hw`` does not import ``sim``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, Protocol
+
+import can
+import numpy as np
+
+from hw.adapter import (
+    CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
+    CW_HALT,
+    CW_SHUTDOWN,
+    CW_SWITCH_ON,
+    NMT_OPERATIONAL,
+    NMT_START,
+    NMT_STOP,
+    NMT_STOPPED,
+    CanLog,
+    CanPort,
+    Codec,
+    Receiver,
+    cia402_state,
+    logger,
+)
+from hw.bus import BusLoad, BusSpec, bus_bitrate, bus_load, open_bus, resolve_bus
+from hw.realtime import Pacer, configure_realtime, restore
+from hw.watchdog import Watchdog
+from walker_qp.config import WalkerConfig
+from walker_qp.controller import FAULT_BITS
+from walker_qp.errors import HardwareError
+from walker_qp.types import Command, Measurement, WalkerBackend
+
+#: CiA 301 EMCY error code of the controller's e-stop frame per fault (DBC VAL_ names).
+EMCY_CODE = {"bus_error": "CanErrorPassive", "drive_silent": "HeartbeatError", "stale": "Communication",
+             "frame_invalid": "ProtocolError", "encoder_invalid": "Sensor", "force_invalid": "Sensor",
+             "drive_fault": "DeviceHardware", "estop": "ExternalError", "deadline": "Software",
+             "qp_fallback": "Software", "internal_error": "InternalSoftware"}
+
+
+class SimNode(Protocol):
+    """What the backend needs from a simulated node (:class:`sim.can_node.SimCanNode`)."""
+
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def reset(self) -> None: ...
+    def truth(self) -> dict[str, Any]: ...
+
+
+#: Builds the simulated node on its own bus: ``factory(bus, codec, mode)``.
+NodeFactory = Callable[[can.BusABC, Codec, str], SimNode]
+
+
+class CanBackend(WalkerBackend):
+    """The walker (real or simulated) behind a CAN bus.
+
+    Parameters
+    ----------
+    cfg
+        Configuration (``cfg.can`` for the bus, ``control.stale_after_s`` for ages).
+    bus
+        The controller's open bus (closed by :meth:`close`).
+    codec
+        The DBC (default ``cfg.can.dbc_path``).
+    node
+        The simulated walker, already built on its own bus (None on hardware).
+    realtime
+        Pace SYNCs by absolute deadlines; stamp arrivals with the monotonic clock.
+        Otherwise the cycle clock is virtual (one period per SYNC) and the run is
+        as fast as the frames come back.
+    log_path
+        CAN traffic log (None: no log).
+    label, load, realtime_report
+        For :meth:`report`.
+    channel
+        Channel name for sent frames in the log (default: the bus's).
+    quiet
+        No lines on stderr.
+    """
+
+    def __init__(self, cfg: WalkerConfig, bus: can.BusABC, codec: Codec | None = None, node: SimNode | None = None,
+                 realtime: bool = False, log_path: str | Path | None = None, label: str = "",
+                 load: BusLoad | None = None, realtime_report: dict[str, str] | None = None, quiet: bool = True,
+                 channel: str | None = None) -> None:
+        self.cfg = cfg
+        self.dt_s = cfg.dt_s
+        c = self.c = cfg.can
+        self.codec = codec or Codec(c.dbc_path or None)
+        self.realtime = realtime
+        self.paces_itself = realtime  # run_loop leaves the pacing to the SYNC schedule here
+        self.label = label or str(getattr(bus, "channel_info", "can"))
+        self.load = load
+        self.realtime_report = realtime_report or {}
+        self.quiet = quiet
+        self._vtime = 0.0
+        self.clock: Callable[[], float] = time.monotonic if realtime else self._virtual_clock
+        cdc = self.codec
+        ctrl = cdc.controller.name
+        accept = [n for n, s in cdc.specs.items() if s.sender != ctrl]
+        self.tpdo1 = [cdc.drive_msg(d, "TPDO1") for d in cdc.drives]
+        self.tpdo2 = [cdc.drive_msg(d, "TPDO2") for d in cdc.drives]
+        self.rpdo1 = [cdc.drive_msg(d, "RPDO1") for d in cdc.drives]
+        self.heartbeats = [cdc.drive_msg(d, "Heartbeat") for d in cdc.drives] + [cdc.node_msg(cdc.ft, "Heartbeat")]
+        self.ft1, self.ft2 = cdc.node_msg(cdc.ft, "TPDO1"), cdc.node_msg(cdc.ft, "TPDO2")
+        self.required = [*self.tpdo1, self.ft1, self.ft2]
+        unchecked = set() if c.drive_e2e else set(self.tpdo1 + self.tpdo2)
+        self.receiver = Receiver(cdc, accept, lambda: self.clock(), c.e2e_max_delta_counter,
+                                 check_e2e=[n for n in accept if n not in unchecked])
+        self.log: CanLog | None = None
+        self.bus = bus
+        self.node = node
+        if node is not None:
+            self.truth = node.truth
+        try:
+            self.log = CanLog(log_path) if log_path else None
+            self.port = CanPort(bus, cdc, self.receiver, self.log, c.tx_timeout_s, channel)
+            self.port.start()
+            if node is not None:
+                node.start()
+        except BaseException:
+            self._release()
+            raise
+        self.watchdog = Watchdog(cdc, cfg)
+        self.pacer = Pacer(self.dt_s, c.late_after_s) if realtime else None
+        self.offset = np.array([c.ft_offset_fx_n, c.ft_offset_fy_n, c.ft_offset_fz_n,
+                                c.ft_offset_tx_nm, c.ft_offset_ty_nm, c.ft_offset_tz_nm])
+        self._mount = (math.cos(c.ft_mount_yaw_rad), math.sin(c.ft_mount_yaw_rad))
+        self._closed = False
+        self._started = False
+        self._resets = 0
+        self._init_run()
+
+    # -- clocks -------------------------------------------------------------------------------
+    def _virtual_clock(self) -> float:
+        return self._vtime
+
+    def _init_run(self) -> None:
+        self._cycle = 0
+        self._syncs = 0
+        self._t0_sync = 0
+        self._t0_wall = 0.0
+        self._sync_wall = 0.0
+        self._late_now = False
+        self.frames_late = 0
+        self.faults_by_kind: dict[str, int] = {}
+        self.fault_details: dict[str, str] = {}
+        self._last_cmd: Command | None = None
+        self._estop_bits = -1
+        self._hb_next = 0.0
+        self._chronic: dict[str, int] = {}
+        self.nonfinite_commands = 0
+        self.boot: dict[str, Any] = {}
+
+    # -- one exchange on the bus -------------------------------------------------------------------
+    def _send_drives(self, controlwords: list[int], wheels_mps: np.ndarray | list[float]) -> None:
+        for name, cw, w in zip(self.rpdo1, controlwords, wheels_mps, strict=True):
+            self.port.send(name, {"Controlword": cw, "TargetVelocity": float(w)})
+
+    def _send_status(self, state: str, triggered: bool, stop: bool, fault_bits: int) -> None:
+        labels = self.codec.specs["Controller_Status"].message.get_signal_by_name("State").choices or {}
+        known = {str(v) for v in labels.values()}
+        self.port.send("Controller_Status", {"State": state if state in known else "unknown",
+                                             "Triggered": int(triggered), "Stop": int(stop),
+                                             "FaultBits": int(fault_bits) & 0xFFFF, "Cycle": self._cycle & 0xFFFF})
+        now = self.clock()
+        if now >= self._hb_next:
+            self._hb_next = now + 0.1
+            self.port.send("Controller_Heartbeat", {"NMTState": NMT_OPERATIONAL})
+
+    def _sync_and_wait(self, timeout_s: float | None = None) -> bool:
+        """SYNC (at the deadline with --realtime), then wait for this cycle's frames.
+
+        A frame missing three cycles in a row is no longer waited for (a silent
+        node must not slow every cycle by the timeout); it is waited for again
+        as soon as one arrives.
+        """
+        self._late_now = False
+        if self.pacer is not None:
+            self._late_now = self.pacer.wait() > self.c.late_after_s
+        expected = [n for n in self.required if self._chronic.get(n, 0) < 3]
+        self.receiver.expect(expected)
+        self._syncs += 1
+        self._vtime = self._syncs * self.dt_s
+        self._sync_wall = time.monotonic()
+        self.port.send("SYNC")
+        if timeout_s is None:
+            timeout_s = self.c.rx_timeout_s if not self.realtime else min(self.c.rx_timeout_s, 0.5 * self.dt_s)
+        ok = self.receiver.wait(timeout_s) if expected else True
+        missing = self.receiver.missing() if not ok else set()
+        self.frames_late += len(missing)
+        for n in self.required:
+            if n in missing:
+                self._chronic[n] = self._chronic.get(n, 0) + 1
+            elif self._arrived(n):
+                self._chronic.pop(n, None)
+        return ok
+
+    def _arrived(self, name: str) -> bool:
+        """A frame of ``name`` arrived since the last SYNC."""
+        stamp = self.receiver.latest[name].stamp
+        return stamp >= (self._sync_wall if self.realtime else self._vtime - 1e-12)
+
+    # -- start-up --------------------------------------------------------------------------------
+    def reset(self) -> Measurement:
+        """NMT start, F/T tare (optional), CiA 402 enable; the first measurement at t = 0.
+
+        Raises
+        ------
+        HardwareError
+            When a node does not answer or a drive does not enable within
+            ``can.boot_timeout_s`` (the message names each node's state).
+        """
+        if self._closed:
+            raise HardwareError("the CAN backend is closed")
+        if self._resets and self.node is not None:
+            self.node.reset()
+        self._resets += 1
+        self._init_run()
+        self.watchdog.reset()
+        for buf in self.receiver.latest.values():
+            if buf.e2e is not None:
+                buf.e2e.reset()
+        if self.pacer is not None:
+            self.pacer = Pacer(self.dt_s, self.c.late_after_s)
+            self.pacer.start()
+        cdc = self.codec
+        for node in [*cdc.drives, cdc.ft]:
+            self.port.send("NMT", {"NMT_Command": NMT_START, "NMT_NodeId": node.node_id})
+        deadline = time.monotonic() + self.c.boot_timeout_s
+        hb0 = {n: self.receiver.latest[n].seq for n in self.heartbeats}
+        if self.c.ft_tare_cycles > 0:
+            self._tare(deadline)
+        enabled = False
+        while time.monotonic() < deadline:
+            states = [self._drive_state(i) for i in range(len(self.tpdo1))]
+            enabled = all(s == "operation_enabled" for s in states) and self._fresh(self.required)
+            heard = all(self.receiver.latest[n].seq > 0 for n in self.heartbeats)
+            if enabled and heard:
+                break
+            cws = [self._next_controlword(s) for s in states]
+            self._send_drives(cws, np.zeros(len(cws)))
+            self._send_status("normal", False, False, 0)
+            self._sync_and_wait(min(self.c.rx_timeout_s, max(self.c.boot_timeout_s / 20, 0.005)))
+        else:
+            raise HardwareError(self._boot_failure(hb0))
+        self._started = True
+        self._t0_sync = self._syncs
+        self._t0_wall = self._sync_wall
+        self.boot = {"boot_cycles": self._syncs, "drive_states": "operation_enabled"}
+        self.watchdog.arm(self.clock(), self.receiver, self.port.tx_errors)
+        return self._measurement()
+
+    def _fresh(self, names: list[str]) -> bool:
+        return all(self._arrived(n) for n in names)
+
+    def _drive_state(self, i: int) -> str:
+        v = self.receiver.latest[self.tpdo1[i]].values
+        return "no_answer" if v is None else cia402_state(int(v["Statusword"]))
+
+    @staticmethod
+    def _next_controlword(state: str) -> int:
+        return {"fault": CW_FAULT_RESET, "switch_on_disabled": CW_SHUTDOWN, "ready_to_switch_on": CW_SWITCH_ON,
+                "switched_on": CW_ENABLE_OPERATION, "operation_enabled": CW_ENABLE_OPERATION,
+                "quick_stop_active": CW_ENABLE_OPERATION}.get(state, CW_SHUTDOWN)
+
+    def _tare(self, deadline: float) -> None:
+        """Average ``can.ft_tare_cycles`` F/T readings with the drives held disabled: the new offset."""
+        samples = []
+        while len(samples) < self.c.ft_tare_cycles and time.monotonic() < deadline:
+            self._send_drives([CW_SHUTDOWN] * len(self.rpdo1), np.zeros(len(self.rpdo1)))
+            self._send_status("normal", False, False, 0)
+            self._sync_and_wait(min(self.c.rx_timeout_s, 0.02))
+            if self._fresh([self.ft1, self.ft2]):
+                f, t = self.receiver.latest[self.ft1].values, self.receiver.latest[self.ft2].values
+                assert f is not None and t is not None
+                samples.append([f["Fx"], f["Fy"], f["Fz"], t["Tx"], t["Ty"], t["Tz"]])
+        if len(samples) < self.c.ft_tare_cycles:
+            raise HardwareError(f"F/T tare: only {len(samples)} of {self.c.ft_tare_cycles} readings from the sensor "
+                                f"(node {self.codec.ft.node_id}) within can.boot_timeout_s")
+        self.offset = np.mean(np.asarray(samples), axis=0)
+        self.boot["ft_tare"] = self.offset.tolist()
+
+    def _boot_failure(self, hb0: dict[str, int]) -> str:
+        cdc = self.codec
+        parts = []
+        for i, d in enumerate(cdc.drives):
+            hb = self.receiver.latest[self.heartbeats[i]]
+            parts.append(f"drive node {d.node_id} ({d.name}): {self._drive_state(i)}"
+                         f"{'' if hb.seq > 0 else ', no heartbeat'}")
+        ft_seen = self.receiver.latest[self.ft1].values is not None
+        parts.append(f"F/T sensor node {cdc.ft.node_id}: {'answering' if ft_seen else 'no answer'}")
+        bus = self.port.bus_state()
+        err = f"; bus {bus}" if bus != "active" else ""
+        if self.port.tx_errors:
+            err += f"; {self.port.tx_errors} failed sends ({self.port.last_tx_error})"
+        return (f"CAN start-up failed within {self.c.boot_timeout_s:.1f} s on {self.label}{err}: " + "; ".join(parts)
+                + ". Check power, wiring and termination (120 ohm at both ends), the bitrate and the node ids "
+                  "(README 'Hardware').")
+
+    # -- the cycle ----------------------------------------------------------------------------------
+    def step(self, command: Command) -> Measurement:
+        """Send the command, SYNC, and return the next measurement.  Never raises on bus trouble."""
+        if self._closed:
+            raise HardwareError("the CAN backend is closed")
+        self._cycle += 1
+        w = np.asarray(command.wheel_velocities_mps, dtype=float)
+        if w.shape != (len(self.rpdo1),) or not np.all(np.isfinite(w)):
+            self.nonfinite_commands += 1
+            w = np.zeros(len(self.rpdo1))
+        self._last_cmd = command
+        self._send_drives([CW_ENABLE_OPERATION] * len(self.rpdo1), w)
+        self._send_status(command.state, command.triggered, command.stop, command.fault_bits)
+        self._estop_frame(command)
+        self._sync_and_wait()
+        return self._measurement()
+
+    def _estop_frame(self, command: Command) -> None:
+        """Controller_EStop (EMCY) when a fault stop starts, its faults change, or it ends."""
+        bits = int(command.fault_bits) if command.stop else 0
+        if bits == self._estop_bits or (self._estop_bits < 0 and not command.stop):
+            return
+        self._estop_bits = bits
+        if command.stop:
+            names = [f for f, b in FAULT_BITS.items() if bits & b]
+            label = next((EMCY_CODE[f] for f in names if f in EMCY_CODE), "Generic")
+            code = self.codec.choice("Controller_EStop", "ErrorCode", label)
+            self.port.send("Controller_EStop", {"ErrorCode": code, "ErrorRegister": 0x11 if code >> 12 == 8 else 0x01,
+                                                "EStop_Active": 1, "FaultBits": bits & 0xFFFF})
+        else:
+            self.port.send("Controller_EStop", {"ErrorCode": 0, "ErrorRegister": 0, "EStop_Active": 0, "FaultBits": 0})
+
+    def _measurement(self) -> Measurement:
+        now = self.clock()
+        v = self.watchdog.evaluate(now, self.receiver, self.port.bus_state(), self.port.tx_errors)
+        faults = list(v.faults)
+        if self._late_now:
+            faults.append("deadline")
+            v.details.setdefault("deadline", "SYNC sent late")
+        kinds = set(faults) | ({"stale"} if v.age_s > self.cfg.control.stale_after_s else set())
+        for f in kinds:
+            self.faults_by_kind[f] = self.faults_by_kind.get(f, 0) + 1
+        for f, text in v.details.items():
+            if f not in self.fault_details:
+                self.fault_details[f] = text
+                if not self.quiet and f != "frame_invalid":
+                    print(f"CAN fault {f}: {text}", file=sys.stderr)
+        pos = np.full(len(self.tpdo1), np.nan)
+        for i, name in enumerate(self.tpdo1):
+            vals = self.receiver.latest[name].values
+            if vals is not None:
+                pos[i] = vals["PositionActual"]
+        wrench = self._wrench()
+        if self.realtime:
+            t_s = self._sync_wall - self._t0_wall
+        else:
+            t_s = (self._syncs - self._t0_sync) * self.dt_s
+        return Measurement(t_s, pos, wrench, float(v.age_s), tuple(faults))
+
+    def _wrench(self) -> np.ndarray:
+        """Handle wrench ``(F_x, F_y, M_z)`` in the base frame: raw minus offset, rotated by the mount."""
+        f, t = self.receiver.latest[self.ft1].values, self.receiver.latest[self.ft2].values
+        if f is None or t is None or f.get("FT_Saturated") or f.get("FT_Fault"):
+            return np.full(3, np.nan)  # the controller raises force_invalid and assumes no push
+        o = self.offset
+        fx, fy, tz = f["Fx"] - o[0], f["Fy"] - o[1], t["Tz"] - o[5]
+        c, s = self._mount
+        return np.array([c * fx - s * fy, s * fx + c * fy, tz])
+
+    # -- exit -------------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Ramp to rest, halt for ``can.stop_cycles``, NMT stop, then release everything (idempotent, never raises)."""
+        if self._closed:
+            return
+        self._closed = True
+        with _sigint_deferred():
+            try:
+                if self._started:
+                    self._stop_sequence()
+            except Exception as e:  # bus gone: the drives' own heartbeat consumer stops them
+                logger.warning("CAN stop sequence incomplete: %s", e)
+            finally:
+                try:
+                    self._release()
+                except Exception as e:
+                    logger.warning("CAN shutdown: %s", e)
+                if not self.quiet:
+                    r = self.report()
+                    print(f"CAN {self.label}: sent {r['frames_sent']}, received {r['frames_received']}, dropped "
+                          f"{r['frames_dropped']}, invalid {r['frames_invalid']}, late {r['frames_late']}, late cycles "
+                          f"{r['late_cycles']}, faults {r['faults_by_kind'] or 'none'}; log {r['can_log_path']}",
+                          file=sys.stderr)
+
+    def _stop_sequence(self) -> None:
+        n = len(self.rpdo1)
+        last = self._last_cmd
+        w = np.zeros(n) if last is None else np.asarray(last.wheel_velocities_mps, dtype=float)
+        if not np.all(np.isfinite(w)):
+            w = np.zeros(n)
+        v = np.zeros(3) if last is None else np.asarray(last.velocity_base, dtype=float)
+        ref = max(float(np.max(np.abs(w), initial=0.0)), float(np.hypot(v[0], v[1])) if np.all(np.isfinite(v)) else 0.0)
+        step = self.cfg.control.decel_mps2 * self.dt_s
+        ramp = math.ceil(ref / step) if ref > 0 else 0
+        timeout = min(self.c.rx_timeout_s, max(self.dt_s, 0.005))
+        state = last.state if last is not None else "normal"
+        bits = last.fault_bits if last is not None else 0
+        self.stop_frames = 0
+        for k in range(1, ramp + 1):
+            self._cycle += 1
+            self._send_drives([CW_ENABLE_OPERATION] * n, w * max(0.0, 1.0 - k * step / ref))
+            self._send_status(state, False, True, bits)
+            self._sync_and_wait(timeout)
+        for _ in range(self.c.stop_cycles):
+            self._cycle += 1
+            self._send_drives([CW_HALT] * n, np.zeros(n))
+            self._send_status(state, False, True, bits)
+            self._sync_and_wait(timeout)
+        for node in [*self.codec.drives, self.codec.ft]:
+            self.port.send("NMT", {"NMT_Command": NMT_STOP, "NMT_NodeId": node.node_id})
+        self.port.send("Controller_Heartbeat", {"NMTState": NMT_STOPPED})
+        self.stop_ramp_cycles = ramp
+
+    def _release(self) -> None:
+        try:
+            if self.node is not None:
+                self.node.stop()
+        finally:
+            port = getattr(self, "port", None)
+            if port is not None:
+                port.close()
+            else:
+                if self.log is not None:
+                    self.log.stop()
+                self.bus.shutdown()
+            if self.realtime:
+                restore()
+
+    # -- figures ---------------------------------------------------------------------------------------
+    def report(self) -> dict[str, Any]:
+        """Bus load, frame counts, faults and timing for the run summary / ``--json``."""
+        r = self.receiver
+        out: dict[str, Any] = {
+            "can_bus": self.label,
+            "can_bitrate": self.load.bitrate if self.load else None,
+            "bus_load": self.load.load if self.load else None,
+            "bus_load_nominal": self.load.nominal if self.load else None,
+            "bus_frames_per_cycle": self.load.frames_per_cycle if self.load else None,
+            "bus_load_warning": bool(self.load.overloaded) if self.load else False,
+            "frames_sent": self.port.sent,
+            "frames_received": r.received,
+            "frames_dropped": r.lost,
+            "frames_invalid": r.invalid,
+            "frames_late": self.frames_late,
+            "frames_unknown": r.unknown,
+            "error_frames": r.error_frames,
+            "tx_errors": self.port.tx_errors,
+            "faults_by_kind": dict(self.faults_by_kind),
+            "fault_details": dict(self.fault_details),
+            "late_cycles": self.pacer.late_cycles if self.pacer is not None else 0,
+            "realtime": self.realtime,
+            "can_log_path": str(self.log.path) if self.log is not None else None,
+            "sim_node": self.node is not None,
+            "ft_offset": self.offset.tolist(),
+        }
+        if self.pacer is not None:
+            out.update({f"sync_{k}": v for k, v in self.pacer.stats().items() if k != "late_cycles"})
+        if self.realtime_report:
+            out["realtime_setup"] = dict(self.realtime_report)
+        out.update(self.boot)
+        return out
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold a Ctrl-C during the stop sequence (bounded: ramp + stop cycles), re-raise it after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    hit: list[bool] = []
+    try:
+        old = signal.signal(signal.SIGINT, lambda *_: hit.append(True))
+    except ValueError:
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+        if hit:
+            raise KeyboardInterrupt
+
+
+def make_can_backend(can_arg: str | None, cfg: WalkerConfig, scenario: Any = None, seed: int | None = None, *,
+                     realtime: bool = False, log_path: str | Path | None = None, bitrate: int | None = None,
+                     options: tuple[tuple[str, Any], ...] = (), node_factory: NodeFactory | None = None,
+                     sim_node: bool | None = None, quiet: bool = False) -> CanBackend:
+    """Open the bus ``--can`` (or ``[can]``) names and build the backend; print the bus load.
+
+    Parameters
+    ----------
+    can_arg
+        ``INTERFACE:CHANNEL``, ``auto[:SECTION]`` or None (the config's bus, else
+        the simulated walker on a virtual bus).
+    cfg
+        Configuration.
+    scenario, seed
+        Passed to ``node_factory`` through its closure by the caller (kept for the
+        historical signature).
+    realtime
+        Absolute-deadline SYNCs, SCHED_FIFO / CPU pinning as ``[can]`` asks.
+    log_path
+        CAN traffic log path (None: none).
+    bitrate, options
+        Override the config's bitrate; extra python-can bus arguments.
+    node_factory
+        Builds the simulated node on its own bus.
+    sim_node
+        Run the simulated node (default: only on a ``virtual`` bus, where no
+        hardware can answer).
+    quiet
+        No bus-load and summary lines on stderr.
+    """
+    spec = resolve_bus(can_arg, cfg.can, bitrate, options)
+    if spec is None:
+        raise HardwareError("--can none selects the in-memory simulator, not a CAN backend")
+    want_node = spec.simulated if sim_node is None else sim_node
+    if want_node and node_factory is None:
+        raise HardwareError(f"{spec.label}: nothing answers on a virtual bus without the simulated walker node")
+    codec = Codec(cfg.can.dbc_path or None)
+    rate = bus_bitrate(spec, cfg.can)
+    load = bus_load(codec, cfg.control.rate_hz, rate)
+    if not quiet:
+        print(load.describe(spec.label), file=sys.stderr)
+    elif load.overloaded:
+        logger.warning(load.describe(spec.label))
+    rt: dict[str, str] = {}
+    if realtime:
+        rt = configure_realtime(cfg.can.sched_fifo_priority, cfg.can.cpu)
+        for key, text in rt.items():
+            if not quiet:
+                print(f"realtime {key}: {text}", file=sys.stderr)
+    bus = open_bus(spec)
+    node = None
+    try:
+        if want_node:
+            assert node_factory is not None
+            node_bus = open_bus(BusSpec(spec.interface, spec.channel, spec.bitrate, spec.context, spec.options))
+            try:
+                node = node_factory(node_bus, codec, "free" if realtime else "sync")
+            except BaseException:
+                node_bus.shutdown()
+                raise
+    except BaseException:
+        bus.shutdown()
+        if realtime:
+            restore()
+        raise
+    try:
+        return CanBackend(cfg, bus, codec, node, realtime=realtime, log_path=log_path, label=spec.label, load=load,
+                          realtime_report=rt, quiet=quiet, channel=spec.channel)
+    except BaseException:
+        if realtime:
+            restore()
+        raise

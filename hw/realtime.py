@@ -1,0 +1,210 @@
+"""Real-time support on Linux: absolute-deadline pacing, SCHED_FIFO, CPU pinning, mlockall.
+
+* :class:`Pacer` sleeps to absolute deadlines on ``CLOCK_MONOTONIC``
+  (``clock_nanosleep(..., TIMER_ABSTIME)`` through ctypes, so a slow cycle never
+  shifts the grid), measures each wake-up's lateness and counts late cycles.
+* :func:`configure_realtime` asks for ``SCHED_FIFO``, pins the calling thread to
+  one CPU and locks memory, each only when permitted; what was refused comes
+  back as a clear sentence instead of an exception.
+* :func:`demote_current_thread` lets helper threads (traffic log, simulated
+  node) give up the real-time policy they inherited.
+
+The garbage collector is kept out of the loop by the loop itself
+(``walker_qp.run.run_loop`` disables it and collects between cycles).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+_CLOCK_MONOTONIC = 1
+_TIMER_ABSTIME = 1
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+def _libc() -> Any:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        lib = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        lib.clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.c_void_p]
+        return lib
+    except (OSError, AttributeError):
+        return None
+
+
+_LIBC = _libc()
+
+
+def sleep_until(deadline_s: float) -> None:
+    """Sleep until ``time.monotonic() >= deadline_s`` (absolute, CLOCK_MONOTONIC)."""
+    if _LIBC is not None:
+        ts = _Timespec(int(deadline_s), int((deadline_s % 1.0) * 1e9))
+        while _LIBC.clock_nanosleep(_CLOCK_MONOTONIC, _TIMER_ABSTIME, ctypes.byref(ts), None) == 4:  # EINTR
+            pass
+        return
+    delay = deadline_s - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+
+
+@dataclass
+class Pacer:
+    """Absolute-deadline pacing on ``time.monotonic``.
+
+    Parameters
+    ----------
+    period_s
+        Cycle period [s].
+    late_after_s
+        A wake-up later than this after its deadline is a late cycle (default 10 % of the period).
+    spin_s
+        Sleep until ``deadline - spin_s`` and busy-wait the rest (0: no spinning).
+    """
+
+    period_s: float
+    late_after_s: float | None = None
+    spin_s: float = 0.0
+    next_deadline_s: float = math.nan
+    cycles: int = 0
+    late_cycles: int = 0
+    skipped: int = 0
+    lateness_s: list[float] = field(default_factory=list)
+
+    def start(self, t0_s: float | None = None) -> float:
+        """Start the grid: the first deadline is one period after ``t0_s`` (default now)."""
+        t0 = time.monotonic() if t0_s is None else t0_s
+        self.next_deadline_s = t0 + self.period_s
+        return t0
+
+    def wait(self) -> float:
+        """Sleep to the next deadline; returns the lateness of this wake-up [s].
+
+        When the caller is more than a whole period behind, the missed slots are
+        skipped (counted) so the grid is kept and no burst of catch-up cycles follows.
+        """
+        if math.isnan(self.next_deadline_s):
+            self.start()
+        deadline = self.next_deadline_s
+        now = time.monotonic()
+        if now < deadline:
+            if self.spin_s > 0.0:
+                if deadline - self.spin_s > now:
+                    sleep_until(deadline - self.spin_s)
+                while time.monotonic() < deadline:
+                    pass
+            else:
+                sleep_until(deadline)
+            now = time.monotonic()
+        late = now - deadline
+        self.cycles += 1
+        self.lateness_s.append(late)
+        if late > (self.late_after_s if self.late_after_s is not None else 0.1 * self.period_s):
+            self.late_cycles += 1
+        self.next_deadline_s = deadline + self.period_s
+        if now >= self.next_deadline_s:
+            missed = int((now - deadline) // self.period_s)
+            self.skipped += missed
+            self.next_deadline_s = deadline + (missed + 1) * self.period_s
+        return late
+
+    def stats(self) -> dict[str, Any]:
+        """Late cycles and wake-up jitter [us]."""
+        out: dict[str, Any] = {"late_cycles": self.late_cycles, "skipped_cycles": self.skipped}
+        if self.lateness_s:
+            lat = np.asarray(self.lateness_s) * 1e6
+            out.update(jitter_us_p50=float(np.percentile(lat, 50)), jitter_us_p99=float(np.percentile(lat, 99)),
+                       jitter_us_max=float(lat.max()))
+        return out
+
+
+_ORIGINAL: dict[str, Any] = {}
+
+
+def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool = True) -> dict[str, str]:
+    """Ask for real-time scheduling for the calling thread (and the threads it starts).
+
+    Parameters
+    ----------
+    fifo_priority
+        ``SCHED_FIFO`` priority 1-99 (0: keep normal scheduling).
+    cpu
+        Pin to this CPU (-1: no pinning).
+    lock_memory
+        ``mlockall`` (no page faults in the loop) when ``fifo_priority > 0``.
+
+    Returns
+    -------
+    dict
+        ``{"sched_fifo": ..., "cpu": ..., "mlockall": ...}``: what was applied,
+        or a sentence saying why not and how to permit it.  Never raises.
+    """
+    out: dict[str, str] = {}
+    linux = sys.platform.startswith("linux") and hasattr(os, "sched_setscheduler")
+    if fifo_priority > 0:
+        if not linux:
+            out["sched_fifo"] = "not available on this platform; normal scheduling"
+        else:
+            try:
+                _ORIGINAL.setdefault("policy", (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+                out["sched_fifo"] = f"SCHED_FIFO priority {fifo_priority}"
+            except (PermissionError, OSError) as e:
+                out["sched_fifo"] = (f"SCHED_FIFO priority {fifo_priority} not permitted ({e.strerror or e}); normal "
+                                     "scheduling. Permit it with CAP_SYS_NICE (sudo setcap cap_sys_nice+ep $(which "
+                                     "python3)) or an rtprio limit ('@realtime - rtprio 90' in "
+                                     "/etc/security/limits.conf, then log in again)")
+        if lock_memory:
+            if _LIBC is None:
+                out["mlockall"] = "not available on this platform"
+            elif _LIBC.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+                _ORIGINAL["mlock"] = True
+                out["mlockall"] = "memory locked"
+            else:
+                err = ctypes.get_errno()
+                out["mlockall"] = (f"mlockall refused ({os.strerror(err)}); page faults possible. Raise the memlock "
+                                   "limit ('@realtime - memlock unlimited' in /etc/security/limits.conf)")
+    if cpu >= 0:
+        if not hasattr(os, "sched_setaffinity"):
+            out["cpu"] = "CPU pinning not available on this platform"
+        else:
+            try:
+                _ORIGINAL.setdefault("affinity", os.sched_getaffinity(0))
+                os.sched_setaffinity(0, {cpu})
+                out["cpu"] = f"pinned to CPU {cpu}"
+            except OSError as e:
+                out["cpu"] = f"cannot pin to CPU {cpu} ({e.strerror or e}); available: {sorted(os.sched_getaffinity(0))}"
+    return out
+
+
+def demote_current_thread() -> None:
+    """Give a helper thread back the policy and CPUs the process had before :func:`configure_realtime`."""
+    try:
+        if "policy" in _ORIGINAL:
+            policy, prio = _ORIGINAL["policy"]
+            os.sched_setscheduler(0, policy, os.sched_param(prio))
+        if "affinity" in _ORIGINAL:
+            os.sched_setaffinity(0, _ORIGINAL["affinity"])
+    except (OSError, AttributeError):
+        pass
+
+
+def restore() -> None:
+    """Undo :func:`configure_realtime` for the calling thread (end of a run; tests)."""
+    demote_current_thread()
+    if _ORIGINAL.pop("mlock", False) and _LIBC is not None:
+        _LIBC.munlockall()
+    _ORIGINAL.clear()
