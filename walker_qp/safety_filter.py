@@ -338,7 +338,7 @@ class SafetyFilter:
                 viol = float(np.max((gu - h) / np.maximum(1.0, np.abs(h))))
                 res.hard_violation = max(viol, 0.0)
                 if viol > self.tol:
-                    reason = f"hard row violated by {viol:.2e}"
+                    reason = f"hard row violated: {viol:.2e} > {self.tol:.0e}"
         if reason:
             res.source, res.reason = "fallback", reason
             target = u_ref if candidate is None else candidate
