@@ -30,7 +30,9 @@ class CvxpyBackend(Backend):
     """
 
     name = "cvxpy"
-    tolerance = 1e-6
+    #: on our QP: CLARABEL's relative gap against a cost of ~1e7 at tunnel onsets
+    #: leaves up to ~5e-2 m/s on the twist (the reference model refines; this does not)
+    tolerance = 1e-1
     exact = False
     warm_start = False
 

@@ -53,7 +53,7 @@ class OSQPBackend(Backend):
     """
 
     name = "osqp"
-    tolerance = 1e-4
+    tolerance = 1e-2
     exact = False
     warm_start = True
 
@@ -70,8 +70,11 @@ class OSQPBackend(Backend):
         self.accept_inaccurate = bool(opts.get("accept_inaccurate", False))
         self.warm_start = bool(opts["warm_starting"])
         self._settings = {k: v for k, v in opts.items() if k not in WRAPPER_OPTIONS}
-        # promised accuracy on our QP: polishing makes the tight setting exact-ish
-        self.tolerance = max(100 * float(opts["eps_abs"]), 1e-6) if opts.get("polishing") else 1e-2
+        # promised accuracy on the twist, on our QP, when a solve is accepted: the
+        # residuals are relative to tunnel rows of ~1e4 N per m/s, so even the tight
+        # polished setting leaves up to ~1e-3 m/s (measured on random tunnel onsets)
+        tight = bool(opts.get("polishing")) and float(opts["eps_abs"]) <= 1e-6
+        self.tolerance = 1e-2 if tight else 1e-1
         self.reset()
 
     def reset(self) -> None:

@@ -50,7 +50,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from walker_qp.config import WalkerConfig
+from walker_qp.kinematics import Kinematics
 from walker_qp.safety_filter import TunnelInputs
+from walker_qp.tunnel import drag_anchor
 
 Array = NDArray[np.float64]
 
@@ -255,41 +257,78 @@ class _Model:
         return H, g
 
 
-def refine_active_set(H: Array, g: Array, E: Array, e0: Array, G: Array, g0: Array, active: list[int],
-                      row_tol: float = 1e-9, max_rounds: int = 20) -> tuple[Array | None, list[int], int]:
-    """Primal active-set iterations on ``min 1/2 z'Hz + g'z, E z + e0 = 0, G z + g0 <= 0``.
+def _eqp(H: Array, g: Array, C: Array, d: Array) -> tuple[Array, Array]:
+    """``argmin 1/2 z'Hz + g'z s.t. C z = d`` and its multipliers (KKT solve + one refinement step)."""
+    n, m = H.shape[0], C.shape[0]
+    K = np.block([[H, C.T], [C, np.zeros((m, m))]])
+    rhs = np.concatenate([-g, d])
+    try:
+        sol = np.linalg.solve(K, rhs)
+    except np.linalg.LinAlgError:
+        sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+    sol = sol + np.linalg.lstsq(K, rhs - K @ sol, rcond=None)[0]
+    return sol[:n], sol[n:]
 
-    Starts from ``active`` (the interior-point solver's guess) and stops at a
-    KKT point: every dropped row holds (``<= row_tol`` relative) and every kept
-    row's multiplier is ``>= 0``.  Returns ``(z or None, active, rounds)``.
+
+def _independent(E: Array, G: Array, rows: list[int]) -> list[int]:
+    """The rows (in the given order) that keep ``[E; G[rows]]`` of full row rank."""
+    keep: list[int] = []
+    base = E.shape[0]
+    for i in rows:
+        M = np.vstack([E, G[[*keep, i]]])
+        if np.linalg.matrix_rank(M, tol=1e-9 * max(1.0, float(np.max(np.abs(M))))) == base + len(keep) + 1:
+            keep.append(i)
+    return keep
+
+
+def refine_active_set(H: Array, g: Array, E: Array, e0: Array, G: Array, g0: Array, z0: Array,
+                      active: list[int], row_tol: float = 1e-9, max_iter: int = 60) -> tuple[Array | None, list[int], int]:
+    """Primal active-set method on ``min 1/2 z'Hz + g'z, E z + e0 = 0, G z + g0 <= 0``.
+
+    Started from the interior-point point ``z0`` and a working set made of the
+    rows in ``active`` (largest multipliers first) that are linearly
+    independent; each iteration solves the equality-constrained QP of the
+    working set, steps towards it with a ratio test (adding the blocking row)
+    or, at its minimiser, drops the row with the most negative multiplier
+    (Nocedal & Wright, Algorithm 16.3).  Returns ``(z or None, working set,
+    iterations)``; ``z`` is a KKT point: all rows hold to ``row_tol``
+    (relative to ``max(1, |g0|)``) and all working-set multipliers are ``>= 0``.
     """
-    act = sorted(set(active))
     scale = np.maximum(1.0, np.abs(g0))
-    for rounds in range(1, max_rounds + 1):
-        C = np.vstack([E, G[act]]) if act else E
-        d = np.concatenate([-e0, -g0[act]]) if act else -e0
-        m = C.shape[0]
-        K = np.block([[H, C.T], [C, np.zeros((m, m))]])
-        rhs = np.concatenate([-g, d])
-        try:
-            sol = np.linalg.solve(K, rhs)
-        except np.linalg.LinAlgError:
-            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
-        # one step of iterative refinement against rounding in the badly scaled KKT matrix
-        sol = sol + np.linalg.lstsq(K, rhs - K @ sol, rcond=None)[0]
-        z, y = sol[: H.shape[0]], sol[H.shape[0] + E.shape[0] :]
-        rows = (G @ z + g0) / scale
-        inactive = np.setdiff1d(np.arange(G.shape[0]), act)
-        viol = inactive[rows[inactive] > row_tol] if inactive.size else inactive
-        ysc = max(1.0, float(np.max(np.abs(y)))) if y.size else 1.0
-        neg = [act[j] for j in range(len(act)) if y[j] < -1e-9 * ysc]
-        if viol.size == 0 and not neg:
-            return z, act, rounds
-        if viol.size:  # add the most violated row
-            act = sorted({*act, int(viol[np.argmax(rows[viol])])})
-        else:  # drop the most negative multiplier
-            act.remove(act[int(np.argmin(y))])
-    return None, act, max_rounds
+    work = _independent(E, G, list(active))
+    z = np.array(z0, dtype=float)
+    for it in range(1, max_iter + 1):
+        C = np.vstack([E, G[work]]) if work else E
+        d = np.concatenate([-e0, -g0[work]]) if work else -e0
+        z_eqp, y_all = _eqp(H, g, C, d)
+        y = y_all[E.shape[0] :]
+        step = z_eqp - z
+        # at the working set's minimiser (or it is feasible, so the full step is taken): check multipliers
+        if np.max(np.abs(step)) <= 1e-12 * max(1.0, float(np.max(np.abs(z)))) or _feasible(G, g0, z_eqp, scale, row_tol):
+            z = z_eqp
+            ysc = max(1.0, float(np.max(np.abs(y)))) if y.size else 1.0
+            if not work or float(np.min(y)) >= -1e-9 * ysc:
+                return (z, work, it) if _feasible(G, g0, z, scale, row_tol) else (None, work, it)
+            work.pop(int(np.argmin(y)))
+            continue
+        # ratio test along the step for rows outside the working set
+        gp = G @ step
+        gz = G @ z + g0
+        alpha, block = 1.0, -1
+        for i in np.flatnonzero(gp > 1e-15 * scale):
+            if int(i) in work:
+                continue
+            a = max(0.0, -gz[i]) / gp[i]
+            if a < alpha:
+                alpha, block = a, int(i)
+        z = z + alpha * step
+        if block >= 0:
+            work.append(block)
+    return None, work, max_iter
+
+
+def _feasible(G: Array, g0: Array, z: Array, scale: Array, tol: float) -> bool:
+    return bool(np.all((G @ z + g0) / scale <= tol))
 
 
 class ReferenceQP:
@@ -336,14 +375,16 @@ class ReferenceQP:
             raise RuntimeError(f"reference QP not solved: {prob.status}")
         status = str(prob.status)
         duals = np.asarray(mdl.hard_con.dual_value, dtype=float).reshape(-1)
-        scale = max(1.0, float(np.max(duals)))
-        active = [int(i) for i in np.flatnonzero(duals > 1e-7 * scale)]
         z = mdl.stacked()
+        active = [int(i) for i in np.flatnonzero(duals > 1e-7 * max(1.0, float(np.max(duals))))]
         refined, rounds = False, 0
         if self.refine:
             E, e0, G, g0 = mdl.affine_rows()
             H, g = mdl.quadratic()
-            zr, act, rounds = refine_active_set(H, g, E, e0, G, g0, active)
+            # the interior point's guess: a positive multiplier on a row it (nearly) touches
+            near = (G @ z + g0) >= -1e-4 * np.maximum(1.0, np.abs(g0))
+            order = sorted((i for i in active if near[i]), key=lambda i: -duals[i])
+            zr, act, rounds = refine_active_set(H, g, E, e0, G, g0, z, order)
             if zr is not None:
                 z, active, refined = zr, act, True
         mdl.assign(z)
@@ -378,6 +419,54 @@ class ReferenceQP:
         for c in mdl.equalities:
             viol = max(viol, float(np.max(np.abs(np.asarray(c.expr.value)))))
         return float(mdl.objective.value), viol
+
+
+#: Kinds of random cycle :func:`random_inputs` draws (which rows it tends to make active).
+INPUT_KINDS = ("free", "wheel", "tunnel", "slip", "ramp", "zone")
+
+
+def random_inputs(rng: np.random.Generator, cfg: WalkerConfig,
+                  kind: str | None = None) -> tuple[Array, Array, Array, TunnelInputs | None, str]:
+    """A random feasible cycle ``(u_ref, u_prev, T, tunnel, kind)`` for tests and sweeps.
+
+    Kinds: ``free`` (tunnel off, reference inside the wheel box), ``wheel``
+    (tunnel off, reference far outside the box), ``tunnel`` (tunnel on,
+    moderate push), ``slip`` (tunnel on, hard push and fast walker: the
+    support force reaches the slip polygon), ``ramp`` (tunnel releasing,
+    ``0 < ramp < 1``), ``zone`` (the safety zone's rows: no forward spring or
+    damper).  The anchor is kept within reach (the controller's
+    :func:`~walker_qp.tunnel.drag_anchor`), so ``u = 0`` is feasible.
+    """
+    kind = str(rng.choice(INPUT_KINDS)) if kind is None else kind
+    if kind not in INPUT_KINDS:
+        raise ValueError(f"kind {kind!r} is not one of {', '.join(INPUT_KINDS)}")
+    lim = cfg.limits
+    w_max = lim.wheel_speed_max_mps
+    kin = Kinematics(cfg.geometry)
+    alphas = rng.uniform(-math.pi, math.pi, 2)
+    t = kin.wheel_matrix(alphas)
+    reach = {"free": 0.3, "wheel": 4.0}.get(kind, 1.5) * w_max
+    u_ref = rng.uniform(-1.0, 1.0, 3) * np.array([reach, reach, reach / cfg.geometry.asoc_distance_l_m])
+    # last command: feasible for a (slightly different) earlier wheel matrix, as in the loop
+    u_prev = u_ref * rng.uniform(0.3, 1.0) + rng.normal(0.0, 0.05, 3)
+    t_prev = kin.wheel_matrix(alphas + rng.normal(0.0, 0.05, 2))  # casters turn a little per cycle
+    u_prev *= min(1.0, w_max / max(1e-12, float(np.max(np.abs(t_prev @ u_prev)))))
+    if kind in ("free", "wheel"):
+        return u_ref, u_prev, t, None, kind
+    tun = cfg.tunnel
+    k = np.full(2, tun.stiffness_n_m) * rng.uniform(0.5, 1.5, 2)
+    b = np.full(2, tun.damping_ns_m) * rng.uniform(0.5, 1.5, 2)
+    if kind == "zone":
+        k[0] = b[0] = 0.0
+    p = rng.normal(0.0, 0.5, 2)
+    max_spring = lim.anchor_force_fraction * lim.slip_force_max_n * math.cos(math.pi / lim.polygon_sides)
+    anchor = drag_anchor(p, p + rng.normal(0.0, 0.15, 2), k, max_spring)
+    psi = float(rng.uniform(-math.pi, math.pi))
+    # world velocity of the last command (the controller's vel_cmd_world)
+    v = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]]) @ u_prev[:2]
+    f = rng.normal(0.0, 150.0 if kind == "slip" else 30.0, 2)
+    ramp = float(rng.uniform(0.02, 0.98)) if kind == "ramp" else 1.0
+    return u_ref, u_prev, t, TunnelInputs(ramp, psi, p, v, anchor, f, k, b), kind
 
 
 def reference_solve(cfg: WalkerConfig, u_ref: Array, u_prev: Array, t: Array,
