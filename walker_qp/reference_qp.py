@@ -395,30 +395,46 @@ class ReferenceQP:
         return ReferenceSolution(u, s, status, refined, mdl.tunnel_on, mask[:8], mask[8:], obj,
                                  time.perf_counter() - t0, {"refine_rounds": rounds})
 
-    def objective_at(self, z: Array, u_ref: Array, u_prev: Array, t: Array,
-                     tunnel: TunnelInputs | None) -> tuple[float, float]:
-        """Reference cost and largest constraint violation at a solver's ``z = [u, s]``.
+    def evaluate(self, z: Array, u_ref: Array, u_prev: Array, t: Array,
+                 tunnel: TunnelInputs | None) -> dict[str, Any]:
+        """The model's quantities at a given ``z = [u, s]`` (no solve).
 
-        Lets a test certify a solver's point against the mathematics: feasible
-        here and no costlier than the reference optimum means optimal.  The
-        violation is in the rows' own units (m/s for wheels, N for the tunnel
-        law, N times the polygon edge length for the slip edges).
+        Returns ``cost``; ``wheel`` (the 8 hard rows ``+T u - w_max, -T u - w_max``);
+        ``tunnel`` (the tunnel law's residual ``M0 a + b0 v+ + F_sup - F - s``
+        per world axis [N], empty while off); ``slip`` (the polygon rows
+        ``-(e_j x (F_sup - a_j))``, <= 0 inside, empty while off); ``f_sup``
+        (the support force [N]) and ``violation`` (the largest of the hard
+        rows and of ``|tunnel|``).  Lets a test compare the builder with the
+        mathematics row by row, and certify a solver's point.
         """
         mdl = self.model(tunnel is not None and tunnel.ramp > 0.0)
         mdl.set_inputs(u_ref, u_prev, t, tunnel)
         zz = np.zeros(sum(mdl.sizes))
         zz[:5] = np.asarray(z[:5], dtype=float)
+        f_sup = np.zeros(0)
         if mdl.tunnel_on:  # the named auxiliaries follow from u
             assert tunnel is not None
             psi = float(tunnel.heading_rad)
             v_next = np.array([[math.cos(psi), -math.sin(psi)], [math.sin(psi), math.cos(psi)]]) @ zz[:2]
             zz[5:7] = v_next
             zz[7:9] = np.asarray(tunnel.position_m) + v_next * self.cfg.dt_s - np.asarray(tunnel.anchor_m)
+            f_sup = np.asarray(tunnel.damping_ns_m) * zz[5:7] + np.asarray(tunnel.stiffness_n_m) * zz[7:9]
         mdl.assign(zz)
-        viol = max(0.0, float(np.max(np.asarray(mdl.hard.value))))
-        for c in mdl.equalities:
-            viol = max(viol, float(np.max(np.abs(np.asarray(c.expr.value)))))
-        return float(mdl.objective.value), viol
+        hard = np.asarray(mdl.hard.value, dtype=float).reshape(-1)
+        tunnel_res = np.asarray(mdl.equalities[-1].expr.value, dtype=float).reshape(-1) if mdl.tunnel_on \
+            else np.zeros(0)
+        viol = max(0.0, float(np.max(hard)), float(np.max(np.abs(tunnel_res))) if tunnel_res.size else 0.0)
+        return {"cost": float(mdl.objective.value), "wheel": hard[:8], "slip": hard[8:], "tunnel": tunnel_res,
+                "f_sup": f_sup, "violation": viol}
+
+    def objective_at(self, z: Array, u_ref: Array, u_prev: Array, t: Array,
+                     tunnel: TunnelInputs | None) -> tuple[float, float]:
+        """Reference cost and largest constraint violation at a solver's ``z = [u, s]``.
+
+        Feasible here and no costlier than the reference optimum means optimal.
+        """
+        ev = self.evaluate(z, u_ref, u_prev, t, tunnel)
+        return ev["cost"], ev["violation"]
 
 
 #: Kinds of random cycle :func:`random_inputs` draws (which rows it tends to make active).
