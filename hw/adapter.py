@@ -393,16 +393,12 @@ class Receiver(can.Listener):
             self._pending = {self.codec.specs[n].frame_id for n in names}
             self._event.clear()
 
-    def wait(self, timeout_s: float) -> bool:
-        """Wait until every expected frame has arrived (True) or ``timeout_s`` passed (False)."""
-        ok = self._event.wait(timeout_s)
+    def wait(self, timeout_s: float) -> set[str]:
+        """Wait until every expected frame has arrived or ``timeout_s`` passed; the names still missing."""
+        self._event.wait(timeout_s)
         with self._lock:
-            self._pending = set()
-        return ok
-
-    def missing(self) -> set[str]:
-        with self._lock:
-            return {self.codec.by_id[i].name for i in self._pending}
+            missing, self._pending = self._pending, set()
+        return {self.codec.by_id[i].name for i in missing}
 
     @property
     def lost(self) -> int:

@@ -216,15 +216,14 @@ class CanBackend(WalkerBackend):
         self.port.send("SYNC")
         if timeout_s is None:
             timeout_s = self.c.rx_timeout_s if not self.realtime else min(self.c.rx_timeout_s, 0.5 * self.dt_s)
-        ok = self.receiver.wait(timeout_s) if expected else True
-        missing = self.receiver.missing() if not ok else set()
+        missing = self.receiver.wait(timeout_s) if expected else set()
         self.frames_late += len(missing)
         for n in self.required:
             if n in missing:
                 self._chronic[n] = self._chronic.get(n, 0) + 1
             elif self._arrived(n):
                 self._chronic.pop(n, None)
-        return ok
+        return not missing
 
     def _arrived(self, name: str) -> bool:
         """A frame of ``name`` arrived since the last SYNC."""
@@ -277,7 +276,7 @@ class CanBackend(WalkerBackend):
         self._started = True
         self._t0_sync = self._syncs
         self._t0_wall = self._sync_wall
-        self.boot = {"boot_cycles": self._syncs, "drive_states": "operation_enabled"}
+        self.boot.update(boot_cycles=self._syncs)
         self.watchdog.arm(self.clock(), self.receiver, self.port.tx_errors)
         return self._measurement()
 
@@ -445,10 +444,33 @@ class CanBackend(WalkerBackend):
             self._send_drives([CW_HALT] * n, np.zeros(n))
             self._send_status(state, False, True, bits)
             self._sync_and_wait(timeout)
+        seq = {n: self.receiver.latest[n].seq for n in self.heartbeats}
         for node in [*self.codec.drives, self.codec.ft]:
             self.port.send("NMT", {"NMT_Command": NMT_STOP, "NMT_NodeId": node.node_id})
         self.port.send("Controller_Heartbeat", {"NMTState": NMT_STOPPED})
         self.stop_ramp_cycles = ramp
+        self.stopped_nodes = self._confirm_stopped(seq)
+
+    def _confirm_stopped(self, seq: dict[str, int]) -> list[str]:
+        """Keep the SYNC going until every node's heartbeat says 'stopped' (at most two heartbeat periods)."""
+        hb_ms = self.codec.specs[self.heartbeats[0]].cycle_time_ms or 100
+        limit = math.ceil(2.0 * hb_ms / 1000.0 / self.dt_s) + 2
+        pending = set(self.heartbeats)
+        for _ in range(limit):
+            for n in list(pending):
+                buf = self.receiver.latest[n]
+                if buf.seq > seq[n] and buf.values is not None and int(buf.values["NMTState"]) == NMT_STOPPED:
+                    pending.discard(n)
+            if not pending or self.port.tx_errors > self.watchdog._tx_errors + 50:
+                break
+            self.receiver.expect(list(pending))
+            if self.pacer is not None:
+                self.pacer.wait()
+            self._syncs += 1
+            self._vtime = self._syncs * self.dt_s
+            self.port.send("SYNC")
+            self.receiver.wait(0.002 if not self.realtime else 0.5 * self.dt_s)
+        return sorted(set(self.heartbeats) - pending)
 
     def _release(self) -> None:
         try:
@@ -492,6 +514,8 @@ class CanBackend(WalkerBackend):
             "sim_node": self.node is not None,
             "ft_offset": self.offset.tolist(),
         }
+        if hasattr(self, "stopped_nodes"):
+            out["nodes_confirmed_stopped"] = len(self.stopped_nodes)
         if self.pacer is not None:
             out.update({f"sync_{k}": v for k, v in self.pacer.stats().items() if k != "late_cycles"})
         if self.realtime_report:

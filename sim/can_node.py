@@ -8,6 +8,8 @@ and answers with the frames the hardware would send, every one encoded by
   / ``Reset``; PDOs only in 'operational', heartbeats in every state.
 * Drives (CiA 402 profile velocity mode): the controlword state machine
   (shutdown -> switch on -> enable operation, quick stop, halt, fault reset);
+  a heartbeat consumer on the controller: silent for ``can.heartbeat_timeout_s``
+  -> quick stop and EMCY 0x8130, as a drive configured per the README does;
   RPDOs are synchronous -- a command received during a period is actuated at
   the next SYNC, as transmission type 0-240 prescribes; at each SYNC the drive
   samples its encoder and sends TPDO1 (statusword, position) and, every n-th
@@ -173,7 +175,8 @@ class SimCanNode:
         self._sender = {name: spec.sender for name, spec in c.specs.items()}
         ctrl = c.controller.name
         accept = [name for name, spec in c.specs.items() if spec.sender == ctrl]
-        handlers: dict[str, Callable[[dict[str, float], float], None]] = {"SYNC": self._on_sync, "NMT": self._on_nmt}
+        handlers: dict[str, Callable[[dict[str, float], float], None]] = {
+            "SYNC": self._on_sync, "NMT": self._on_nmt, c.node_msg(c.controller, "Heartbeat"): self._on_master_heartbeat}
         for d in self.drives:
             handlers[d.rpdo1] = self._rpdo_handler(d)
         self.receiver = Receiver(c, accept, time.monotonic, cfg.can.e2e_max_delta_counter, handlers=handlers)
@@ -194,6 +197,8 @@ class SimCanNode:
         self._fresh = False
         self.closed = False
         self._running = False
+        self.master_timeout_s = cfg.can.heartbeat_timeout_s  # the drives' heartbeat consumer time (0x1016)
+        self._master_seen = math.nan
 
     # -- life cycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -214,6 +219,7 @@ class SimCanNode:
             self.world.reset()
             self.started = self._fresh = False
             self.syncs = 0
+            self._master_seen = math.nan
             self._boot()
 
     def _boot(self) -> None:
@@ -271,10 +277,28 @@ class SimCanNode:
             return NMT_PREOPERATIONAL
         return state
 
+    def _now(self) -> float:
+        """The node's clock: SYNC count in sync mode, wall clock when free-running."""
+        return self.syncs * self.dt_s if self.mode == "sync" else time.monotonic()
+
+    def _on_master_heartbeat(self, _values: dict[str, float], _stamp: float) -> None:
+        with self.lock:
+            self._master_seen = self._now()
+
+    def _check_master(self) -> None:
+        """CiA 301 heartbeat consumer on the controller: silent too long -> quick stop (0x6007) and an EMCY."""
+        if math.isnan(self._master_seen) or self._now() - self._master_seen <= self.master_timeout_s:
+            return
+        for d in self.drives:
+            if d.state == "operation_enabled":
+                d.state, d.in_effect_mps, d.target_mps = "quick_stop_active", 0.0, 0.0
+                self._emit(d.emcy, {"ErrorCode": 0x8130, "ErrorRegister": 0x11, "ManufacturerError": 0})
+
     def _on_sync(self, _values: dict[str, float], _stamp: float) -> None:
         with self.lock:
             self.syncs += 1
             k = self.syncs
+            self._check_master()
             for name in list(self.faults.trip):
                 d = self._node_of.get(name)
                 if d is not None and d.state != "fault":
@@ -380,6 +404,7 @@ class SimCanNode:
         while not self._stop.is_set():
             pacer.wait()
             with self.lock:
+                self._check_master()
                 if self.started:
                     self.world.advance(self._wheel_cmd(), h)
                 if time.monotonic() >= t_hb:
