@@ -431,9 +431,6 @@ class CanLog(can.Listener):
         self._q.put(msg)
 
     def _run(self) -> None:
-        from hw.realtime import demote_current_thread
-
-        demote_current_thread()
         while True:
             msg = self._q.get()
             if msg is None:

@@ -215,7 +215,7 @@ class CanBackend(WalkerBackend):
         self._sync_wall = time.monotonic()
         self.port.send("SYNC")
         if timeout_s is None:
-            timeout_s = self.c.rx_timeout_s if not self.realtime else min(self.c.rx_timeout_s, 0.5 * self.dt_s)
+            timeout_s = self._rx_timeout()
         missing = self.receiver.wait(timeout_s) if expected else set()
         self.frames_late += len(missing)
         for n in self.required:
@@ -224,6 +224,13 @@ class CanBackend(WalkerBackend):
             elif self._arrived(n):
                 self._chronic.pop(n, None)
         return not missing
+
+    def _rx_timeout(self, startup: bool = False) -> float:
+        """How long to wait for a cycle's frames: ``can.rx_timeout_s``, at most half a period with --realtime."""
+        t = self.c.rx_timeout_s
+        if startup:
+            t = min(t, max(self.c.boot_timeout_s / 20, 0.005))
+        return min(t, 0.5 * self.dt_s) if self.realtime else t
 
     def _arrived(self, name: str) -> bool:
         """A frame of ``name`` arrived since the last SYNC."""
@@ -270,10 +277,15 @@ class CanBackend(WalkerBackend):
             cws = [self._next_controlword(s) for s in states]
             self._send_drives(cws, np.zeros(len(cws)))
             self._send_status("normal", False, False, 0)
-            self._sync_and_wait(min(self.c.rx_timeout_s, max(self.c.boot_timeout_s / 20, 0.005)))
+            self._sync_and_wait(self._rx_timeout(startup=True))
         else:
             raise HardwareError(self._boot_failure(hb0))
         self._started = True
+        if self.pacer is not None:  # the run's timing figures start with the walk, on the same grid
+            self.pacer.lateness_s.clear()
+            self.pacer.cycles = self.pacer.late_cycles = self.pacer.skipped = 0
+        self.frames_late = 0  # start-up answers are not late: the nodes were still coming up
+        self._chronic.clear()
         self._t0_sync = self._syncs
         self._t0_wall = self._sync_wall
         self.boot.update(boot_cycles=self._syncs)
@@ -299,7 +311,7 @@ class CanBackend(WalkerBackend):
         while len(samples) < self.c.ft_tare_cycles and time.monotonic() < deadline:
             self._send_drives([CW_SHUTDOWN] * len(self.rpdo1), np.zeros(len(self.rpdo1)))
             self._send_status("normal", False, False, 0)
-            self._sync_and_wait(min(self.c.rx_timeout_s, 0.02))
+            self._sync_and_wait(self._rx_timeout(startup=True))
             if self._fresh([self.ft1, self.ft2]):
                 f, t = self.receiver.latest[self.ft1].values, self.receiver.latest[self.ft2].values
                 assert f is not None and t is not None
@@ -430,7 +442,6 @@ class CanBackend(WalkerBackend):
         ref = max(float(np.max(np.abs(w), initial=0.0)), float(np.hypot(v[0], v[1])) if np.all(np.isfinite(v)) else 0.0)
         step = self.cfg.control.decel_mps2 * self.dt_s
         ramp = math.ceil(ref / step) if ref > 0 else 0
-        timeout = min(self.c.rx_timeout_s, max(self.dt_s, 0.005))
         state = last.state if last is not None else "normal"
         bits = last.fault_bits if last is not None else 0
         self.stop_frames = 0
@@ -438,12 +449,12 @@ class CanBackend(WalkerBackend):
             self._cycle += 1
             self._send_drives([CW_ENABLE_OPERATION] * n, w * max(0.0, 1.0 - k * step / ref))
             self._send_status(state, False, True, bits)
-            self._sync_and_wait(timeout)
+            self._sync_and_wait()
         for _ in range(self.c.stop_cycles):
             self._cycle += 1
             self._send_drives([CW_HALT] * n, np.zeros(n))
             self._send_status(state, False, True, bits)
-            self._sync_and_wait(timeout)
+            self._sync_and_wait()
         seq = {n: self.receiver.latest[n].seq for n in self.heartbeats}
         for node in [*self.codec.drives, self.codec.ft]:
             self.port.send("NMT", {"NMT_Command": NMT_STOP, "NMT_NodeId": node.node_id})

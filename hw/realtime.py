@@ -6,8 +6,10 @@
 * :func:`configure_realtime` asks for ``SCHED_FIFO``, pins the calling thread to
   one CPU and locks memory, each only when permitted; what was refused comes
   back as a clear sentence instead of an exception.
-* :func:`demote_current_thread` lets helper threads (traffic log, simulated
-  node) give up the real-time policy they inherited.
+* Threads started afterwards (receive notifier, traffic log, simulated node)
+  inherit the policy on purpose: with one interpreter lock, a helper thread at
+  normal priority that is preempted while holding it would stall the control
+  thread (priority inversion).
 
 The garbage collector is kept out of the loop by the loop itself
 (``walker_qp.run.run_loop`` disables it and collects between cycles).
@@ -190,8 +192,7 @@ def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool 
     return out
 
 
-def demote_current_thread() -> None:
-    """Give a helper thread back the policy and CPUs the process had before :func:`configure_realtime`."""
+def _undo() -> None:
     try:
         if "policy" in _ORIGINAL:
             policy, prio = _ORIGINAL["policy"]
@@ -204,7 +205,7 @@ def demote_current_thread() -> None:
 
 def restore() -> None:
     """Undo :func:`configure_realtime` for the calling thread (end of a run; tests)."""
-    demote_current_thread()
+    _undo()
     if _ORIGINAL.pop("mlock", False) and _LIBC is not None:
         _LIBC.munlockall()
     _ORIGINAL.clear()

@@ -63,7 +63,7 @@ from hw.adapter import (
     NodeInfo,
     Receiver,
 )
-from hw.realtime import Pacer, demote_current_thread
+from hw.realtime import Pacer
 from sim.backend import SimWorld
 from sim.scenario import Scenario
 from walker_qp.config import WalkerConfig
@@ -397,7 +397,6 @@ class SimCanNode:
 
     # -- free-running world ----------------------------------------------------------------------
     def _run_free(self) -> None:
-        demote_current_thread()
         h = 1.0 / self.cfg.can.sim_rate_hz
         pacer = Pacer(h)
         t_hb = pacer.start() + self.heartbeat_period_s

@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--can-log", type=Path, help="CAN traffic log; .log (candump), .asc or .blf by suffix "
                                                 "(default: next to the cycle log, <name>.can.log)")
     p.add_argument("--no-can-log", action="store_true", help="do not record the CAN traffic")
+    p.add_argument("--sched-fifo", type=int, metavar="PRIO",
+                   help="with --realtime: SCHED_FIFO priority 1-99 for the control thread (default: config can.sched_fifo_priority)")
+    p.add_argument("--cpu", type=int, help="with --realtime: pin the control thread to this CPU (default: config can.cpu)")
     p.add_argument("--sim-node", action="store_true",
                    help="also run the simulated walker node on the named bus (e.g. --can socketcan:vcan0 --sim-node)")
     p.add_argument("--log", type=Path, help="cycle log path (default: runs/walker-<time>.mcap)")
@@ -112,6 +115,10 @@ def make_backend(args: argparse.Namespace, cfg: WalkerConfig, scenario: Any) -> 
         from sim.can_node import node_factory
     except ImportError as e:
         raise WalkerError(f"the CAN layer (hw.backend) is not available: {e}; use --backend memory") from e
+    rt = {k: v for k, v in (("sched_fifo_priority", getattr(args, "sched_fifo", None)),
+                            ("cpu", getattr(args, "cpu", None))) if v is not None}
+    if rt:
+        cfg = merge(cfg, {"can": rt})
     can_log = None
     if cfg.can.log and not getattr(args, "no_can_log", False):
         can_log = (getattr(args, "can_log", None) or cfg.can.log_path
