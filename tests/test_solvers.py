@@ -20,7 +20,7 @@ import pytest
 import solvers
 from solvers import Backend, Problem, Solution, SolverNotAvailableError
 from solvers.base import silenced_c_stdout
-from walker_qp.config import WalkerConfig
+from walker_qp.config import WalkerConfig, merge
 from walker_qp.reference_qp import INPUT_KINDS, ReferenceQP, random_inputs
 from walker_qp.safety_filter import QPBuilder, SafetyFilter, hard_rows_at
 
@@ -262,6 +262,10 @@ class FakeBackend(Backend):
         return sol
 
 
+#: generous deadline so a loaded machine never turns another rejection into "deadline"
+#: (the "slow" fake reports 1 s, far beyond it)
+RELAXED = merge(CFG, {"qp": {"solve_deadline_us": 1e5}})
+
 REASONS = {"slow": "deadline", "bad_point": "hard row violated", "fail": "solver failed",
            "nan": "non-finite solution", "raise": "solver exception"}
 
@@ -269,7 +273,7 @@ REASONS = {"slow": "deadline", "bad_point": "hard row violated", "fail": "solver
 @pytest.mark.parametrize("mode", sorted(REASONS))
 def test_safety_filter_rejects_and_falls_back(mode: str) -> None:
     rng = np.random.default_rng(5)
-    sf = SafetyFilter(CFG, FakeBackend(mode))
+    sf = SafetyFilter(RELAXED, FakeBackend(mode))
     for kind in ("wheel", "slip", "tunnel"):
         u_ref, u_prev, t, tunnel, _ = random_inputs(rng, CFG, kind)
         res = sf.filter(u_ref, u_prev, t, tunnel)
@@ -284,7 +288,7 @@ def test_safety_filter_rejects_and_falls_back(mode: str) -> None:
 
 def test_good_answer_passes_the_filter() -> None:
     rng = np.random.default_rng(6)
-    sf = SafetyFilter(CFG, FakeBackend("none"))
+    sf = SafetyFilter(RELAXED, FakeBackend("none"))
     u_ref, u_prev, t, tunnel, _ = random_inputs(rng, CFG, "slip")
     res = sf.filter(u_ref, u_prev, t, tunnel)
     assert res.source == "qp" and res.reason == ""
@@ -295,11 +299,10 @@ def test_controller_counts_rejections_by_reason(mode: str) -> None:
     """Every rejected cycle is counted under one key per reason (not one per value)."""
     from sim.backend import InMemoryBackend
     from sim.scenario import shipped
-    from walker_qp.config import merge
     from walker_qp.controller import Controller
 
     sc = shipped("near_limit")
-    cfg = merge(CFG, sc.controller)
+    cfg = merge(RELAXED, sc.controller)
     ctl = Controller(cfg, FakeBackend(mode))
     sim = InMemoryBackend(cfg, sc)
     meas = sim.reset()
