@@ -54,7 +54,7 @@ random numbers across parameter sets), so the same trial gives the same row on
 any executor.  The safety filter's solve deadline is wall-clock dependent (a slow
 solve on a loaded machine falls back), so with ``deterministic = true`` (default)
 the sweep sets ``qp.solve_deadline_us`` to its maximum; the timing columns
-(:data:`TIMING_COLUMNS`) are the only ones that differ between runs.
+(:data:`VOLATILE_COLUMNS`) are the only ones that differ between runs.
 """
 
 from __future__ import annotations
@@ -116,10 +116,11 @@ ALIASES: dict[str, str] = {
     "trigger.kind": "trigger",
 }
 
-#: Columns that depend on the machine and its load, not on the trial (excluded when comparing runs).
-TIMING_COLUMNS: tuple[str, ...] = (
+#: Columns that depend on the machine, its load or the source tree, not on the trial (timing, where it ran,
+#: rate-limited log counts, traceback text): the only columns allowed to differ between executors and runs.
+VOLATILE_COLUMNS: tuple[str, ...] = (
     "qp_solve_us_p50", "qp_solve_us_p99", "step_us_p50", "step_us_p99", "deadline_misses", "jitter_us_p99",
-    "trial_wall_s", "sim_s_per_wall_s", "worker", "log_warnings", "log_first_warning",
+    "trial_wall_s", "sim_s_per_wall_s", "worker", "log_warnings", "log_first_warning", "traceback",
 )
 
 #: Summary keys not copied into a row (per-run bookkeeping of ``walker_qp.run``).

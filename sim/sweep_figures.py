@@ -118,18 +118,29 @@ def pareto(plan: SweepPlan, sets: pd.DataFrame, path: Path) -> Path:
         for trig in dict.fromkeys(sets["trigger.kind"].tolist()):
             sel = (sets["trigger.kind"] == trig).to_numpy()
             c = TRIGGER_COLORS.get(str(trig))
-            ax.scatter(x[sel & feas], y[sel & feas], color=c, s=30, label=f"{trig} (feasible)", zorder=3)
-            ax.scatter(x[sel & ~feas], y[sel & ~feas], color=c, s=30, marker="x", alpha=0.6,
-                       label=f"{trig} (infeasible)", zorder=2)
+            if (sel & feas).any():
+                ax.scatter(x[sel & feas], y[sel & feas], color=c, s=30, label=f"{trig} (feasible)", zorder=3)
+            if (sel & ~feas).any():
+                ax.scatter(x[sel & ~feas], y[sel & ~feas], color=c, s=30, marker="x", alpha=0.6,
+                           label=f"{trig} (infeasible)", zorder=2)
         f2 = _front_2d(x, y, eligible)
         order = np.argsort(x[f2])
         ax.plot(x[f2][order], y[f2][order], "k--", lw=1, label="2-D front", zorder=1)
         ring = sets["pareto"].to_numpy(bool)
         ax.scatter(x[ring], y[ring], s=110, facecolors="none", edgecolors="k", lw=1.2,
                    label="Pareto front (all objectives)", zorder=4)
+        # one label per distinct point of the front (sets with the same outcome share it)
+        spots: dict[tuple[float, float], list[str]] = {}
+        span = (np.nanmax(x) - np.nanmin(x) or 1.0, np.nanmax(y) - np.nanmin(y) or 1.0) if f2.any() else (1.0, 1.0)
         for i in np.flatnonzero(f2):
-            ax.annotate(sets["param_set"].iloc[i], (x[i], y[i]), textcoords="offset points", xytext=(4, 4),
-                        fontsize=7)
+            key = (round(x[i] / span[0], 2), round(y[i] / span[1], 2))
+            spots.setdefault(key, []).append(str(sets["param_set"].iloc[i]))
+        for i in np.flatnonzero(f2):
+            key = (round(x[i] / span[0], 2), round(y[i] / span[1], 2))
+            names = spots.pop(key, None)
+            if names:
+                text = names[0] if len(names) == 1 else f"{names[0]} (+{len(names) - 1} same)"
+                ax.annotate(text, (x[i], y[i]), textcoords="offset points", xytext=(4, 4), fontsize=7)
         ax.set_xlabel(f"{_label(xm)} (mean over falls)")
         ax.set_ylabel("critical distance [cm] (mean over detected falls)")
         ax.grid(alpha=0.3)

@@ -88,30 +88,31 @@ def _objective_base(name: str) -> str:
     return name[:-4] if name.endswith("_max") else name
 
 
-def _coerce(df: pd.DataFrame) -> pd.DataFrame:
-    """Column dtypes from the values (so the table is the same whoever wrote the rows)."""
-    for c in df.columns:
-        vals = [v for v in df[c].tolist() if v is not None and not (isinstance(v, float) and math.isnan(v))]
-        if not vals:
-            df[c] = pd.array([None] * len(df), dtype="Float64") if c not in ("error", "traceback") else \
-                pd.array([None] * len(df), dtype="string")
-        elif all(isinstance(v, (bool, np.bool_)) for v in vals):
-            df[c] = pd.array([None if v is None or (isinstance(v, float) and math.isnan(v)) else bool(v)
-                              for v in df[c].tolist()], dtype="boolean")
-        elif all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) for v in vals):
-            df[c] = pd.array([None if v is None or (isinstance(v, float) and math.isnan(v)) else int(v)
-                              for v in df[c].tolist()], dtype="Int64")
-        elif all(isinstance(v, (int, float, np.number)) and not isinstance(v, (bool, np.bool_)) for v in vals):
-            df[c] = pd.to_numeric(df[c], errors="coerce").astype("float64")
-        else:
-            df[c] = pd.array([None if v is None or (isinstance(v, float) and math.isnan(v)) else str(v)
-                              for v in df[c].tolist()], dtype="string")
-    return df
+_STRING_COLUMNS = ("error", "traceback", "log_first_warning", "fall_direction", "worker", "fallback_reasons", "faults")
+
+
+def _isnull(v: Any) -> bool:
+    return v is None or (isinstance(v, float) and math.isnan(v))
+
+
+def _column(name: str, values: list[Any]) -> Any:
+    """A typed column from raw row values (dtypes follow the values, so the table is the same
+    whoever wrote the rows): boolean / Int64 / float64 / string, missing values as NA."""
+    vals = [v for v in values if not _isnull(v)]
+    if not vals:
+        return pd.array([None] * len(values), dtype="string" if name in _STRING_COLUMNS else "Float64")
+    if all(isinstance(v, (bool, np.bool_)) for v in vals):
+        return pd.array([None if _isnull(v) else bool(v) for v in values], dtype="boolean")
+    if all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) for v in vals):
+        return pd.array([None if _isnull(v) else int(v) for v in values], dtype="Int64")
+    if all(isinstance(v, (int, float, np.number)) and not isinstance(v, (bool, np.bool_)) for v in vals):
+        return np.array([np.nan if _isnull(v) else float(v) for v in values], dtype=float)
+    return pd.array([None if _isnull(v) else str(v) for v in values], dtype="string")
 
 
 def trials_table(plan: SweepPlan, rows: dict[str, dict[str, Any]]) -> pd.DataFrame:
     """Tidy table, one row per finished trial, in plan order (not completion order)."""
-    from sim.sweep import IDENTITY_COLUMNS, KEY_PARAMS, TIMING_COLUMNS
+    from sim.sweep import IDENTITY_COLUMNS, KEY_PARAMS, VOLATILE_COLUMNS
 
     ordered, seen = [], set()
     for t in plan.tasks:
@@ -122,10 +123,9 @@ def trials_table(plan: SweepPlan, rows: dict[str, dict[str, Any]]) -> pd.DataFra
     rest: list[str] = []
     for r in ordered:
         rest += [k for k in r if k not in lead and k not in rest]
-    tail = [c for c in (*TIMING_COLUMNS, "traceback") if c in rest]
+    tail = [c for c in VOLATILE_COLUMNS if c in rest]
     cols = lead + [c for c in rest if c not in tail] + tail
-    df = pd.DataFrame([{c: r.get(c) for c in cols} for r in ordered], columns=cols)
-    return _coerce(df)
+    return pd.DataFrame({c: _column(c, [r.get(c) for r in ordered]) for c in cols}, columns=cols)
 
 
 def _stat(s: pd.Series, fn: str) -> float:
