@@ -125,7 +125,7 @@ class Pacer:
 
     def stats(self) -> dict[str, Any]:
         """Late cycles and wake-up jitter [us]."""
-        out: dict[str, Any] = {"late_cycles": self.late_cycles, "skipped_cycles": self.skipped}
+        out: dict[str, Any] = {"cycles": self.cycles, "late_cycles": self.late_cycles, "skipped_cycles": self.skipped}
         if self.lateness_s:
             lat = np.asarray(self.lateness_s) * 1e6
             out.update(jitter_us_p50=float(np.percentile(lat, 50)), jitter_us_p99=float(np.percentile(lat, 99)),

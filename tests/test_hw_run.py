@@ -72,7 +72,8 @@ def test_realtime_run_reports_late_cycles_and_jitter(tmp_path: Path, capsys: pyt
     s, _ = run_json(capsys, "--can", "virtual:rt", "--realtime", "--duration", "0.4", "--log", str(tmp_path / "r.mcap"),
                       "--no-can-log")
     assert s["realtime"] and s["cycles"] == 80
-    assert isinstance(s["late_cycles"], int) and 0 <= s["late_cycles"] <= 80
+    assert s["sync_cycles"] >= 80 + 10  # the walk, then the exit ramp and the halt cycles, all on the grid
+    assert isinstance(s["late_cycles"], int) and 0 <= s["late_cycles"] <= s["sync_cycles"]
     assert s["sync_jitter_us_p99"] >= s["sync_jitter_us_p50"] >= 0.0
     assert 0.35 < s["wall_time_s"] < 3.0  # paced by the wall clock, not as fast as possible
 
