@@ -176,6 +176,7 @@ def replay(cfg: Any, cycles: list[Cycle], spec: Spec, z_ref: np.ndarray) -> dict
     finally:
         if gc_was:
             gc.enable()
+    on = np.array([c.tunnel is not None and c.tunnel.ramp > 0.0 for c in cycles])
     err_u = np.abs(x[:, :3] - z_ref[:, :3]).max(axis=1)
     err_s = np.abs(x[:, 3:] - z_ref[:, 3:]).max(axis=1)
     found = np.isfinite(err_u)
@@ -187,6 +188,9 @@ def replay(cfg: Any, cycles: list[Cycle], spec: Spec, z_ref: np.ndarray) -> dict
         "p99_us": float(np.percentile(us, 99)),
         "max_us": float(np.max(us)),
         "solve_median_us": float(np.median(solve) * 1e6),
+        "median_us_tunnel_off": float(np.median(us[~on])) if np.any(~on) else None,
+        "median_us_tunnel_on": float(np.median(us[on])) if np.any(on) else None,
+        "failed_tunnel_on": int(np.sum(~found & on)),
         "iterations_median": float(np.median(iters)),
         "max_err": float(np.max(err_u[found])) if np.any(found) else math.inf,
         "max_slack_err_n": float(np.max(err_s[found])) if np.any(found) else math.inf,
@@ -229,10 +233,18 @@ def run(scenario: str = "near_limit", cycles: int | None = None, specs: list[Spe
         "backends": rows,
         "default": default,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-                    "platform": platform.platform()},
+                    "platform": platform.platform(), "load_average_1min": _load()},
     }
     out["targets"] = check_targets(out)
     return out
+
+
+def _load() -> float | None:
+    """1-minute load average (other processes on the machine inflate p99 and max)."""
+    try:
+        return float(os.getloadavg()[0])
+    except (AttributeError, OSError):
+        return None
 
 
 def check_targets(result: dict[str, Any]) -> dict[str, Any]:
@@ -289,7 +301,9 @@ def format_table(result: dict[str, Any]) -> str:
                       + (f"{sp:.0f}x faster than the cvxpy re-solve (>= {TARGET_SPEEDUP:.0f}x: {ok(t['speedup_ok'])})"
                          if sp is not None else "no cvxpy row")]
     m = result["machine"]
-    lines.append(f"machine: {m['cpus']} CPUs, Python {m['python']}, numpy {m['numpy']}, {m['platform']}")
+    load = m.get("load_average_1min")
+    lines.append(f"machine: {m['cpus']} CPUs, Python {m['python']}, numpy {m['numpy']}, {m['platform']}"
+                 + (f", load average {load:.1f}" if load is not None else ""))
     return "\n".join(lines)
 
 
