@@ -159,6 +159,7 @@ class CanBackend(WalkerBackend):
         self._closed = False
         self._started = False
         self._resets = 0
+        self._syncs = 0
         self._init_run()
 
     # -- clocks -------------------------------------------------------------------------------
@@ -167,8 +168,7 @@ class CanBackend(WalkerBackend):
 
     def _init_run(self) -> None:
         self._cycle = 0
-        self._syncs = 0
-        self._t0_sync = 0
+        self._t0_sync = self._syncs  # the cycle clock runs on across resets: frames in flight stay old
         self._t0_wall = 0.0
         self._sync_wall = 0.0
         self._late_now = False
@@ -255,12 +255,14 @@ class CanBackend(WalkerBackend):
         self._init_run()
         self.watchdog.reset()
         for buf in self.receiver.latest.values():
+            buf.values, buf.stamp = None, -math.inf
             if buf.e2e is not None:
                 buf.e2e.reset()
         if self.pacer is not None:
             self.pacer = Pacer(self.dt_s, self.c.late_after_s)
             self.pacer.start()
         cdc = self.codec
+        first_sync = self._syncs
         for node in [*cdc.drives, cdc.ft]:
             self.port.send("NMT", {"NMT_Command": NMT_START, "NMT_NodeId": node.node_id})
         deadline = time.monotonic() + self.c.boot_timeout_s
@@ -288,7 +290,7 @@ class CanBackend(WalkerBackend):
         self._chronic.clear()
         self._t0_sync = self._syncs
         self._t0_wall = self._sync_wall
-        self.boot.update(boot_cycles=self._syncs)
+        self.boot.update(boot_cycles=self._syncs - first_sync)
         self.watchdog.arm(self.clock(), self.receiver, self.port.tx_errors)
         return self._measurement()
 

@@ -235,3 +235,14 @@ def test_only_the_adapter_builds_frames_or_calls_cantools():
             continue
         text = path.read_text()
         assert "can.Message(" not in text and "import cantools" not in text, path
+
+
+def test_stock_drive_tpdo_without_e2e_bytes_is_accepted_when_configured():
+    """``can.drive_e2e = false``: a CiA 402 drive's TPDO1 holds only statusword + position (6 bytes)."""
+    rx = Receiver(CODEC, ["Drive1_TPDO1", "FT_TPDO1"], clock=lambda: 2.0, check_e2e=["FT_TPDO1"])
+    stock = (0x0237).to_bytes(2, "little") + (12345).to_bytes(4, "little", signed=True)
+    rx.on_message_received(can.Message(arbitration_id=0x181, data=stock, is_extended_id=False))
+    assert rx.latest["Drive1_TPDO1"].values["PositionActual"] == pytest.approx(1.2345) and rx.invalid == 0
+    strict = Receiver(CODEC, ["Drive1_TPDO1"], clock=lambda: 2.0)
+    strict.on_message_received(can.Message(arbitration_id=0x181, data=stock, is_extended_id=False))
+    assert strict.invalid == 1 and strict.latest["Drive1_TPDO1"].values is None

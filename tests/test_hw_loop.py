@@ -210,3 +210,18 @@ def test_mounted_sensor_rotation_is_undone():
     a = np.array([c.velocity_base for c in cmds_rot])
     b = np.array([c.velocity_base for c in cmds])
     assert np.max(np.abs(a - b)) < 1e-3
+
+
+def test_reset_twice_restarts_the_walk():
+    backend = virtual_backend("again")
+    try:
+        first = backend.reset()
+        w = np.full(4, 0.2)
+        for _ in range(20):
+            backend.step(Command(0.0, w, np.array([0.2, 0.0, 0.0])))
+        again = backend.reset()
+        assert again.t_s == first.t_s == 0.0 and again.faults == ()
+        assert np.allclose(again.wheel_positions_m, first.wheel_positions_m)
+        assert backend.truth()["walker_pose"] == [0.0, 0.0, 0.0]
+    finally:
+        backend.close()
