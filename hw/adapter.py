@@ -337,6 +337,7 @@ class Receiver(can.Listener):
         self.error_classes = 0
         self.bus_off = False
         self.exceptions: list[str] = []
+        self.exception_count = 0
         self.handler_errors = 0
         self._pending: set[int] = set()
         self._event = threading.Event()
@@ -383,6 +384,7 @@ class Receiver(can.Listener):
 
     def on_error(self, exc: Exception) -> None:
         """The bus raised in the notifier thread (device unplugged, bus-off on some interfaces)."""
+        self.exception_count += 1
         if len(self.exceptions) < 100:
             self.exceptions.append(f"{type(exc).__name__}: {exc}")
         time.sleep(0.001)  # a persistently failing recv must not spin the notifier thread at 100 % CPU

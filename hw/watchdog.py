@@ -90,7 +90,7 @@ class Watchdog:
         self._seen = {name: buf.seq for name, buf in receiver.latest.items()}
         self._invalid = receiver.invalid
         self._errors = receiver.error_frames
-        self._exceptions = len(receiver.exceptions)
+        self._exceptions = receiver.exception_count
         self._tx_errors = tx_errors
 
     @property
@@ -188,8 +188,8 @@ class Watchdog:
         if tx_errors > self._tx_errors:
             reasons.append(f"{tx_errors - self._tx_errors} failed send(s)")
             self._tx_errors = tx_errors
-        if len(receiver.exceptions) > self._exceptions:
+        if receiver.exception_count > self._exceptions:
             reasons.append(f"receive error: {receiver.exceptions[-1]}")
-            self._exceptions = len(receiver.exceptions)
+            self._exceptions = receiver.exception_count
         if reasons:
             active.setdefault("bus_error", "; ".join(reasons))

@@ -23,9 +23,9 @@ from walker_qp.types import Command
 #: Deterministic controller: no wall-clock QP deadline (it would make fallbacks depend on machine load).
 CFG = merge(WalkerConfig(), {"qp": {"solve_deadline_us": 1e6}})
 #: A short walk with a fall, so the agreement covers the force tunnel too.
-SCENARIO = scenario_from_dict({"seed": 3, "duration_s": 6.0, "subject": {"name": "S1"},
-                               "segment": [{"kind": "straight", "duration_s": 6.0, "speed_mps": 0.4}],
-                               "fall": {"onset_s": 3.5, "direction": "right"}}, "short_fall")
+SCENARIO = scenario_from_dict({"seed": 3, "duration_s": 7.0, "subject": {"name": "S1"},
+                               "segment": [{"kind": "straight", "duration_s": 7.0, "speed_mps": 0.4}],
+                               "fall": {"onset_s": 5.0, "direction": "right"}}, "short_fall")
 CODEC = Codec()
 
 
@@ -65,7 +65,7 @@ def closed_loop(backend, n: int, cfg: WalkerConfig = CFG):
     return np.array(poses), cmds, np.array(meas_t), ctrl
 
 
-N = int(5.0 / CFG.dt_s)
+N = int(6.5 / CFG.dt_s)
 
 
 @pytest.fixture(scope="module")
