@@ -10,7 +10,7 @@ inverted pendulum in the fall direction,
 ``m e'' = k_d e + F_c exp(-t / tau_c) - F_int . d``, with the toppling stiffness
 ``k_d = m g (1 - BWS) / L`` (BWS: the body-weight-support fraction the linear
 drive carries, section 3.2) and a collapse force ``F_c`` (the stance leg giving
-way) that starts it.  It is resisted only by the
+way, a fraction of body weight) that starts it.  It is resisted only by the
 interaction force with the walker: if the walker runs away the patient falls
 (``|e| >= fall_limit_m``), if it holds the patient is caught.
 """
@@ -42,7 +42,7 @@ class Subject:
     name: str = "S1"
     mass_kg: float = 70.0
     pendulum_length_m: float = 1.0
-    body_weight_support: float = 0.88
+    body_weight_support: float = 0.92
     speed_mps: float = 0.4
     stride_time_s: float = 1.1
     sway_amplitude_m: float = 0.025
@@ -53,11 +53,16 @@ class Subject:
     yaw_stiffness_nm_rad: float = 40.0
     yaw_damping_nms_rad: float = 6.0
     forward_oscillation: float = 0.08
-    stumble_speed_mps: float = 0.05
-    collapse_force_n: float = 100.0
+    stumble_speed_mps: float = 0.1
+    collapse_fraction: float = 0.1
     collapse_time_s: float = 0.25
     fall_limit_m: float = 0.35
     fall_stop_time_s: float = 0.3
+
+    @property
+    def collapse_force_n(self) -> float:
+        """``F_c``: the collapse force at the fall onset, a fraction of body weight [N]."""
+        return self.collapse_fraction * self.mass_kg * G_MPS2
 
     @property
     def toppling_stiffness_n_m(self) -> float:
@@ -68,17 +73,16 @@ class Subject:
 def sway_shape(phase: float, skew: float, asymmetry: float) -> float:
     """Unit sway over one stride, ``phase`` in [0, 1): one max and one min per period.
 
-    A warped sinusoid ``sin(2 pi phi(phase))`` with a monotone phase warp (so the
-    number of extrema is unchanged), plus a small second harmonic scaled by
-    ``skew``; ``skew < 0.25`` keeps the derivative's sign pattern of a sine.
+    ``sin(2 pi phi) + skew/2 sin(4 pi phi)`` of a smooth monotone phase warp
+    ``phi = phase - a/(2 pi) sin(2 pi phase)`` (``phi' = 1 - a cos(2 pi phase) > 0``
+    for ``|a| < 1``), so the shape is smooth, periodic and keeps exactly one
+    maximum and one minimum for ``skew < 0.35``; ``a`` makes one half-stride
+    longer than the other (hemiparetic asymmetry).
     """
-    a = max(-0.45, min(0.45, asymmetry))
-    ph = phase % 1.0
-    # monotone warp: the first half-stride lasts (0.5 + a/2), the second (0.5 - a/2)
-    split = 0.5 + 0.5 * a
-    warped = 0.5 * ph / split if ph < split else 0.5 + 0.5 * (ph - split) / (1.0 - split)
-    x = 2.0 * math.pi * warped
-    return math.sin(x) + skew * math.sin(2.0 * x) * 0.5
+    a = max(-0.6, min(0.6, asymmetry))
+    phi = phase - a / (2.0 * math.pi) * math.sin(2.0 * math.pi * phase)
+    x = 2.0 * math.pi * phi
+    return math.sin(x) + 0.5 * skew * math.sin(2.0 * x)
 
 
 @dataclass(frozen=True)

@@ -28,10 +28,16 @@ class TrialResult:
     records: list[dict[str, Any]]
 
 
+#: Offline trials are judged on the simulated clock: a wall-clock solve deadline would make the
+#: result depend on how busy the machine is (a late solve switches to the fallback), so trials
+#: lift it to its maximum; real-time behaviour is measured by the benchmarks and ``run``.
+OFFLINE = {"qp": {"solve_deadline_us": 1e6}}
+
+
 def trial_config(scenario: Scenario, overrides: dict[str, Any] | None = None,
                  base: WalkerConfig | None = None) -> WalkerConfig:
-    """Base config, then the scenario's controller overrides, then ``overrides``."""
-    cfg = base or load_config()
+    """Base config (deadline lifted, :data:`OFFLINE`), the scenario's overrides, then ``overrides``."""
+    cfg = merge(base or load_config(), OFFLINE)
     if scenario.controller:
         cfg = merge(cfg, scenario.controller)
     return merge(cfg, overrides) if overrides else cfg

@@ -107,7 +107,7 @@ class EstimatorConfig:
 
     process_noise_q: float = param(0.1, "-", "Q_d = 0.1 I, eq 6.6", lo=0.0, hi=1e6, lo_open=True)
     measurement_noise_r: float = param(0.01, "m^2", "R_d = 0.01, eq 6.7", lo=0.0, hi=1e6, lo_open=True)
-    torso_jerk_std: float = param(0.02, "m/s^3", "white-jerk intensity of the torso filter used by the SGC (not in thesis; tuned in sim)", lo=0.0, hi=1e3, lo_open=True)
+    torso_jerk_std: float = param(0.1, "m/s^3", "white-jerk intensity of the torso filter used by the SGC (not in thesis; tuned in sim)", lo=0.0, hi=1e3, lo_open=True)
     torso_measurement_std_m: float = param(0.004, "m", "torso reading p + F/K: encoder and F/T noise (section 3.3)", lo=0.0, hi=1.0, lo_open=True)
 
 
@@ -169,11 +169,13 @@ class TriggerConfig:
     kind: str = param("sgc", "-", "which trigger arms the tunnel", choices=("sgc", "safety_zone", "none"))
     sgc_delta_m2_s2: float = param(0.01, "m^2/s^2", "delta of eq 7.23", lo=0.0, hi=10.0, lo_open=True)
     sgc_step_time_s: float = param(0.55, "s", "EMA time constant = step time (section 7.4)", lo=0.05, hi=10.0)
+    sgc_arm_strides: float = param(1.0, "strides", "SGC judges only this long after gait starts or stops (Lemma 7.1 needs periodic gait)", lo=0.0, hi=10.0)
+    sgc_transition_mps: float = param(0.04, "m/s", "a gait transition: walker velocity this far from its one-stride mean", lo=0.0, hi=5.0, lo_open=True)
+    sgc_transition_delta_factor: float = param(4.0, "-", "delta is multiplied by this for sgc_arm_strides after a gait transition", lo=1.0, hi=1000.0)
     sgc_trend_correction: bool = param(True, "-", "trend-corrected EMA for f_hat (removes the lag on a drifting midline; plain EMA of 7.4 when false)", choices=None)
     sgc_estimate_step_time: bool = param(True, "-", "estimate the step time online from the sway", choices=None)
-    sgc_forward: bool = param(True, "-", "extend SGC to the forward axis (oscillation of forward velocity)", choices=None)
-    sgc_forward_delta_m2_s2: float = param(0.02, "m^2/s^2", "delta of the forward-axis criterion", lo=0.0, hi=100.0, lo_open=True)
-    sgc_forward_steady_mps2: float = param(0.15, "m/s^2", "forward criterion armed only while the mean speed changes slower than this", lo=0.0, hi=10.0, lo_open=True)
+    sgc_forward: bool = param(False, "-", "extend SGC to the forward axis (README: catches some forward falls, costs false triggers)", choices=None)
+    sgc_forward_delta_m2_s2: float = param(0.01, "m^2/s^2", "delta of the forward-axis criterion", lo=0.0, hi=100.0, lo_open=True)
     zone_y1_m: float = param(0.05, "m", "|Y1| = 5 cm (thesis typo .05 cm), section 7.2.1.1", lo=0.0, hi=1.0, lo_open=True)
     zone_range_m: float = param(0.15, "m", "Y2 - Y1 = 0.15 m, section 7.2.1.1", lo=0.0, hi=1.0, lo_open=True)
     zone_stiffness_n_m: float = param(600.0, "N/m", "K > 533 N/m, eq 7.9", lo=0.0, hi=1e6, lo_open=True)

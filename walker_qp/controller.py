@@ -246,7 +246,8 @@ class Controller:
             inputs = TriggerInputs(meas.t_s, self.dt_s, pos, vel, acc, heading, yaw_rate)
         else:
             inputs = TriggerInputs(meas.t_s, self.dt_s, torso[:2, 0], torso[:2, 1], torso[:2, 2], float(torso[2, 0]),
-                                   float(torso[2, 1]))
+                                   float(torso[2, 1]), (float(self.u_prev[0]), float(self.u_prev[1]),
+                                                       float(self.u_prev[2]) * cfg.geometry.asoc_distance_l_m))
         fired = self.trigger.update(inputs)
         prev_state = self.fall.state
         if isinstance(self.trigger, SafetyZone):

@@ -30,7 +30,10 @@ class TriggerInputs:
     position_m, velocity_mps, acceleration_mps2
         World ``(x, y)`` Kalman estimates (eqs 6.1-6.9).
     heading_rad, yaw_rate_rad_s
-        Platform heading and its rate.
+        Heading of the frame the inputs are in, and its rate.
+    walker_velocity_mps
+        Twist of the walker, base frame, its yaw rate times the ASOC lever ``l'``
+        so that all three are m/s (gait transitions, for the SGC's arming).
     """
 
     t_s: float
@@ -40,6 +43,7 @@ class TriggerInputs:
     acceleration_mps2: Array
     heading_rad: float
     yaw_rate_rad_s: float
+    walker_velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 def heading_frame_kinematics(inp: TriggerInputs) -> tuple[float, float, float, float]:
@@ -117,9 +121,10 @@ class StableGaitCriterion:
         """Re-arm: forget the EMA and the displacement integrals."""
         self.f = self.f_hat = 0.0
         self.f_slope = 0.0
+        self.v_walker_mean = np.zeros(3)
+        self.since_transition_s = 0.0
         self.fx = self.fx_hat = 0.0
         self.v_mean = 0.0
-        self.steady_s = 0.0
         self.g = self.g_fwd = 0.0
         self.step_time = StepTimeEstimator(self.cfg.sgc_step_time_s)
         self.fired_axis = ""
@@ -133,9 +138,10 @@ class StableGaitCriterion:
         """Advance one cycle; True when the gait is unstable (``g > delta``)."""
         v_fwd, v_lat, a_fwd, a_lat = heading_frame_kinematics(inp)
         dt = inp.dt_s
+        self._track_gait_transitions(inp.walker_velocity_mps, dt)
         self.f += v_lat * dt
         self.g = sgc_value(self.f, self.f_hat, a_lat)
-        lateral = self.g > self.cfg.sgc_delta_m2_s2
+        lateral = self.g > self.delta_scale * self.cfg.sgc_delta_m2_s2
         k = dt / max(self.tau_s, dt)
         if not lateral:
             self._update_midline(k, dt)
@@ -143,20 +149,49 @@ class StableGaitCriterion:
                 self.step_time.update(inp.t_s, self.f - self.f_hat)
         forward = False
         if self.cfg.sgc_forward:
-            # forward displacement about the moving-mean progression, same lemma; it is periodic
-            # (the lemma's premise) only in steady gait, so it is armed only once the mean speed has
-            # been steady for a stride: starts and stops are not periodic and are not judged
+            # forward displacement about the moving-mean progression, same lemma: periodic in
+            # steady gait (two oscillations a stride), judged under the same arming as the lateral.
+            # Only a forward divergence counts: ahead of the mean and accelerating forward; the
+            # mirror case (behind and decelerating) is what every stop looks like.
             self.fx += (v_fwd - self.v_mean) * dt
-            self.g_fwd = sgc_value(self.fx, self.fx_hat, a_fwd)
-            forward = self.steady_s >= 2.0 * self.tau_s and self.g_fwd > self.cfg.sgc_forward_delta_m2_s2
+            self.g_fwd = sgc_value(self.fx, self.fx_hat, a_fwd) if a_fwd > 0.0 else 0.0
+            forward = self.g_fwd > self.delta_scale * self.cfg.sgc_forward_delta_m2_s2
             if not forward:
-                dv = k * (v_fwd - self.v_mean)
-                self.v_mean += dv
+                self.v_mean += k * (v_fwd - self.v_mean)
                 self.fx_hat += k * (self.fx - self.fx_hat)
-                steady = abs(dv / dt) < self.cfg.sgc_forward_steady_mps2
-                self.steady_s = self.steady_s + dt if steady else 0.0
         self.fired_axis = "lateral" if lateral else ("forward" if forward else "")
         return lateral or forward
+
+    @property
+    def armed(self) -> bool:
+        """Steady gait: ``sgc_arm_strides`` strides since the last gait transition.
+
+        Lemma 7.1 needs a periodic ``f``.  Gait initiation and termination, the
+        start and end of a side step or of a turn are not periodic (the first
+        step's sway starts off-centre, the midline jumps) and the EMA has not
+        caught up, so a transition raises the threshold (:attr:`delta_scale`) for
+        that long instead of trusting ``delta``.  Steady walking and standing still
+        are both steady.
+        """
+        return self.since_transition_s >= 2.0 * self.cfg.sgc_arm_strides * self.tau_s
+
+    @property
+    def delta_scale(self) -> float:
+        """1 in steady gait; ``sgc_transition_delta_factor`` during a gait transition,
+        when Lemma 7.1 does not hold but a fall must still be caught."""
+        return 1.0 if self.armed else self.cfg.sgc_transition_delta_factor
+
+    def _track_gait_transitions(self, velocity_mps: tuple[float, float, float], dt: float) -> None:
+        """A transition: the walker's twist leaves its one-stride moving mean by more than
+        ``sgc_transition_mps`` (the walker follows the user's intent, not the sway): starts,
+        stops, side steps, turn entries and reversals."""
+        v = np.asarray(velocity_mps, dtype=float)
+        k = dt / max(2.0 * self.tau_s, dt)
+        self.v_walker_mean += k * (v - self.v_walker_mean)
+        if float(np.linalg.norm(v - self.v_walker_mean)) > self.cfg.sgc_transition_mps:
+            self.since_transition_s = 0.0
+        else:
+            self.since_transition_s += dt
 
     def _update_midline(self, k: float, dt: float) -> None:
         """EMA of ``f`` (eq 7.23's ``f_hat``), optionally trend-corrected (Holt).
@@ -228,6 +263,9 @@ class NoTrigger:
     value = 0.0
     fired_axis = ""
 
+    def __init__(self, cfg: TriggerConfig | None = None) -> None:
+        self.cfg = cfg
+
     def reset(self) -> None:
         pass
 
@@ -240,4 +278,6 @@ Trigger = StableGaitCriterion | SafetyZone | NoTrigger
 
 def make_trigger(cfg: TriggerConfig) -> Trigger:
     """The trigger named by ``cfg.kind``."""
-    return {"sgc": StableGaitCriterion, "safety_zone": SafetyZone, "none": NoTrigger}[cfg.kind](cfg)  # type: ignore[operator]
+    kinds: dict[str, type[StableGaitCriterion] | type[SafetyZone] | type[NoTrigger]] = {
+        "sgc": StableGaitCriterion, "safety_zone": SafetyZone, "none": NoTrigger}
+    return kinds[cfg.kind](cfg)
