@@ -158,6 +158,7 @@ class CanBackend(WalkerBackend):
         self._mount = (math.cos(c.ft_mount_yaw_rad), math.sin(c.ft_mount_yaw_rad))
         self._closed = False
         self._started = False
+        self._nmt_started = False
         self._resets = 0
         self._syncs = 0
         self._init_run()
@@ -263,6 +264,7 @@ class CanBackend(WalkerBackend):
             self.pacer.start()
         cdc = self.codec
         first_sync = self._syncs
+        self._nmt_started = True
         for node in [*cdc.drives, cdc.ft]:
             self.port.send("NMT", {"NMT_Command": NMT_START, "NMT_NodeId": node.node_id})
         deadline = time.monotonic() + self.c.boot_timeout_s
@@ -418,7 +420,7 @@ class CanBackend(WalkerBackend):
         self._closed = True
         with _sigint_deferred():
             try:
-                if self._started:
+                if self._started or self._nmt_started:  # also after a failed start: some drives may be enabled
                     self._stop_sequence()
             except Exception as e:  # bus gone: the drives' own heartbeat consumer stops them
                 logger.warning("CAN stop sequence incomplete: %s", e)

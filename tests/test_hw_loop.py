@@ -186,6 +186,7 @@ def test_start_up_fails_clearly_when_nothing_answers():
         finally:
             backend.close()
     assert not hasattr(backend, "truth")  # hardware: no ground truth
+    assert backend.port.sent >= 5 + CFG.can.stop_cycles * 6 + 5  # NMT start, halts to any drive that did enable, NMT stop
 
 
 def test_f_t_tare_removes_the_sensor_bias():
