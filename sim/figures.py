@@ -1,0 +1,105 @@
+"""Figures like the thesis's fig 7.6, 8.1 and 8.2, from cycle records (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+Record = dict[str, Any]
+
+
+def _series(records: Sequence[Record]) -> dict[str, np.ndarray]:
+    t = np.array([r["t_s"] for r in records])
+    truth = [r.get("truth", {}) for r in records]
+    pose = np.array([tr.get("walker_pose", r.get("pose", [0, 0, 0])) for tr, r in zip(truth, records, strict=True)])
+    vel = np.array([tr.get("walker_velocity_world", [0.0, 0.0]) for tr in truth])
+    flag = np.array([r.get("state", "normal") != "normal" for r in records], dtype=float)
+    torso = np.array([tr.get("torso_m", [np.nan, np.nan]) for tr in truth])
+    return {"t": t, "x": pose[:, 0], "y": pose[:, 1], "speed": np.hypot(vel[:, 0], vel[:, 1]), "flag": flag,
+            "torso_y": torso[:, 1]}
+
+
+def lateral_with_flag(records: Sequence[Record], path: Path, title: str = "") -> Path:
+    """Fig 7.6: lateral displacement of the walker along its forward travel, with the trigger flag."""
+    s = _series(records)
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    ax.plot(s["x"], 100 * s["y"], label="walker lateral y")
+    if np.any(np.isfinite(s["torso_y"])):
+        ax.plot(s["x"], 100 * s["torso_y"], lw=0.8, alpha=0.7, label="torso lateral y (truth)")
+    ax.set_xlabel("forward position x [m]")
+    ax.set_ylabel("lateral displacement [cm]")
+    ax2 = ax.twinx()
+    ax2.step(s["x"], s["flag"], color="k", lw=1, where="post", label="trigger flag")
+    ax2.set_ylabel("flag [0/1]")
+    ax2.set_ylim(-0.1, 1.5)
+    ax.set_title(title or "Lateral trajectory and trigger flag (thesis fig 7.6)")
+    fig.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def velocity_decay(records: Sequence[Record], t_trigger: float | None, path: Path) -> Path:
+    """Fig 8.1: walker speed around the trigger (dashed line) decaying to rest."""
+    s = _series(records)
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    ax.plot(s["t"], s["speed"], label="walker speed")
+    ax.axhline(0.0, color="r", lw=0.8)
+    if t_trigger is not None:
+        ax.axvline(t_trigger, color="k", ls="--", label="trigger")
+        ax.set_xlim(t_trigger - 2.0, t_trigger + 3.0)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("speed [m/s]")
+    ax.set_title("Velocity after the trigger (thesis fig 8.1)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def tunnel_on_off(on: Sequence[Record], off: Sequence[Record], onset_s: float | None, path: Path) -> Path:
+    """Fig 8.2: the patient's lateral displacement with the tunnel on against off."""
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    for recs, label, color in ((on, "tunnel on", "tab:blue"), (off, "tunnel off", "tab:red")):
+        s = _series(recs)
+        ax.plot(s["t"], 100 * s["torso_y"], color=color, label=f"torso lateral, {label}")
+    ax.axhline(0.0, color="k", lw=0.8)
+    if onset_s is not None:
+        ax.axvline(onset_s, color="gray", ls=":", label="fall onset")
+        ax.set_xlim(onset_s - 2.0, onset_s + 5.0)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("lateral displacement [cm]")
+    ax.set_title("Tunnel on against off (thesis fig 8.2)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def run_figures(records: Sequence[Record], summary: dict[str, Any], outdir: str | Path, cfg: Any,
+                scenario: Any) -> list[Path]:
+    """The three figures for one run; fig 8.2's 'off' run is the same trial with no trigger."""
+    from sim.trials import run_trial
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [
+        lateral_with_flag(records, out / "fig7_6_lateral_trigger.png"),
+        velocity_decay(records, summary.get("triggered_at_s"), out / "fig8_1_velocity_decay.png"),
+    ]
+    if scenario.fall is not None:
+        base = dataclasses.replace(cfg, trigger=dataclasses.replace(cfg.trigger, kind="none"))
+        off = run_trial(scenario, base=base).records
+        paths.append(tunnel_on_off(records, off, scenario.fall.onset_s, out / "fig8_2_tunnel_on_off.png"))
+    return paths
