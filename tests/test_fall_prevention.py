@@ -61,7 +61,7 @@ def test_sgc_never_fires_on_periodic_gait(amp: float, stride: float, skew: float
 
 def test_sgc_fires_on_a_divergence():
     dt = 0.005
-    t, f, v, a = sway(0.03, 1.1, 0.1, 0.2, dt, 15.0)
+    t, f, _v, _a = sway(0.03, 1.1, 0.1, 0.2, dt, 15.0)
     onset = 10.0
     e = np.where(t > onset, 0.01 * (np.cosh(3.0 * (t - onset)) - 1.0), 0.0)  # inverted-pendulum divergence
     fe = f + e
@@ -83,7 +83,7 @@ def test_qp_with_tunnel_reproduces_closed_form_when_no_limit_binds():
     (rho c^2 >> W) makes the QP follow the tunnel law."""
     rng = np.random.default_rng(1)
     sf = SafetyFilter(CFG, solvers.get_backend("daqp"))
-    adm, tun = CFG.admittance, CFG.tunnel
+    adm = CFG.admittance
     checked = 0
     for _ in range(200):
         tin = tunnel_inputs(rng, 5.0, spread=0.3)

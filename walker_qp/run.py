@@ -266,7 +266,7 @@ def run(args: argparse.Namespace) -> RunResult:
     duration = args.duration if args.duration is not None else scenario.total_duration_s
     if not (duration > 0):
         raise WalkerError(f"--duration must be > 0, got {duration}")
-    n_cycles = int(round(duration / cfg.dt_s))
+    n_cycles = round(duration / cfg.dt_s)
     controller = Controller(cfg, make_solver(cfg))
     backend = make_backend(args, cfg, scenario)
     log_path = args.log or Path("runs") / f"walker-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
