@@ -56,7 +56,12 @@ def _numeric(values: pd.Series) -> bool:
 
 
 def metric_vs_param(plan: SweepPlan, sets: pd.DataFrame, key: str, path: Path) -> Path:
-    """Six panels: each ch. 8 metric (mean +- std over a set's trials) against ``key``, one colour per trigger."""
+    """Six panels: each ch. 8 metric (mean +- std over a set's trials) against ``key``.
+
+    One line per trigger; when exactly one other parameter is swept (with at most
+    eight values) one line per value of it too, otherwise the line is the mean over
+    the other parameters at each value of ``key``.
+    """
     from sim.sweep import short_name
 
     plt = _plt()
@@ -68,18 +73,30 @@ def metric_vs_param(plan: SweepPlan, sets: pd.DataFrame, key: str, path: Path) -
     logx = numeric and np.all(xs > 0) and xs.max() / xs.min() >= 20
     triggers = list(dict.fromkeys(sets["trigger.kind"].tolist())) if "trigger.kind" in sets else ["?"]
     others = [k for k in plan.spec.swept if k not in (key, "trigger.kind")]
+    split = others[0] if len(others) == 1 and sets[others[0]].nunique() <= 8 else None
+    levels = list(dict.fromkeys(sets[split].tolist())) if split else [None]
+    styles = ["o-", "s--", "^:", "d-."]
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, m in zip(axes.flat, PANEL_METRICS, strict=True):
-        for trig in triggers:
-            sel = (sets["trigger.kind"] == trig).to_numpy() if "trigger.kind" in sets else np.ones(len(sets), bool)
-            mean, std = _mean_std(sets[sel], m)
-            x = xs[sel]
-            color = TRIGGER_COLORS.get(str(trig), None)
-            ax.errorbar(x, mean, yerr=np.nan_to_num(std), fmt="o", ms=4, alpha=0.6 if others else 0.9,
-                        color=color, capsize=2, label=str(trig) if len(triggers) > 1 else None)
-            # mean over the other swept parameters at each value of this one
-            df = pd.DataFrame({"x": x, "y": mean}).dropna().groupby("x", sort=True)["y"].mean()
-            if len(df) > 1:
-                ax.plot(df.index, df.to_numpy(), "-", color=color, lw=1.5)
+        for ti, trig in enumerate(triggers):
+            for li, level in enumerate(levels):
+                sel = (sets["trigger.kind"] == trig).to_numpy() if "trigger.kind" in sets else np.ones(len(sets), bool)
+                if split:
+                    sel = sel & (sets[split] == level).to_numpy()
+                if not sel.any():
+                    continue
+                mean, std = _mean_std(sets[sel], m)
+                x = xs[sel]
+                color = palette[li % len(palette)] if split else TRIGGER_COLORS.get(str(trig))
+                parts = ([str(trig)] if len(triggers) > 1 else []) + ([f"{short_name(split)}={level:g}"
+                                                                       if isinstance(level, float) else
+                                                                       f"{short_name(split)}={level}"] if split else [])
+                ax.errorbar(x, mean, yerr=np.nan_to_num(std), fmt=styles[ti % len(styles)][0], ms=4,
+                            alpha=0.6 if (others and not split) else 0.9, color=color, capsize=2,
+                            label=", ".join(parts) or None)
+                line = pd.DataFrame({"x": x, "y": mean}).dropna().groupby("x", sort=True)["y"].mean()
+                if len(line) > 1:
+                    ax.plot(line.index, line.to_numpy(), styles[ti % len(styles)][1:], color=color, lw=1.5)
         ax.set_title(_label(m), fontsize=10)
         if logx:
             ax.set_xscale("log")
@@ -87,9 +104,14 @@ def metric_vs_param(plan: SweepPlan, sets: pd.DataFrame, key: str, path: Path) -
             ax.set_xticks(range(len(cats)), [str(c) for c in cats])
         ax.set_xlabel(f"{short_name(key)} ({key})")
         ax.grid(alpha=0.3)
-    if len(triggers) > 1:
-        axes.flat[0].legend(title="trigger", fontsize=8)
-    note = f"; points: every set, line: mean over {', '.join(short_name(o) for o in others)}" if others else ""
+    if len(triggers) > 1 or split:
+        axes.flat[0].legend(fontsize=8)
+    if split:
+        note = f"; one line per {short_name(split)}"
+    elif others:
+        note = f"; points: every set, line: mean over {', '.join(short_name(o) for o in others)}"
+    else:
+        note = ""
     fig.suptitle(f"{plan.spec.name}: ch. 8 metrics against {short_name(key)} (mean ± std over the set's trials{note})",
                  fontsize=11)
     fig.savefig(path, dpi=110)
@@ -141,7 +163,7 @@ def pareto(plan: SweepPlan, sets: pd.DataFrame, path: Path) -> Path:
             if names:
                 text = names[0] if len(names) == 1 else f"{names[0]} (+{len(names) - 1} same)"
                 ax.annotate(text, (x[i], y[i]), textcoords="offset points", xytext=(4, 4), fontsize=7)
-        ax.set_xlabel(f"{_label(xm)} (mean over falls)")
+        ax.set_xlabel(f"{_label(xm)} (mean over detected falls)")
         ax.set_ylabel("critical distance [cm] (mean over detected falls)")
         ax.grid(alpha=0.3)
     handles, labels = axes[0].get_legend_handles_labels()

@@ -9,9 +9,10 @@ Definitions (per parameter set, over its finished trials):
   its fall-free walking: a no-fall trial entirely, a fall trial before the onset);
 - **false triggers per minute of walking**: false triggers / minutes walked before
   any fall (standing still is not counted as walking);
-- response time, critical distance and detection latency are averaged over the
-  *detected* falls; peak support force, slack and fall excursion over all fall
-  trials; ``_std`` is the sample standard deviation, ``_max`` the worst case;
+- response time, critical distance, detection latency, peak support force and
+  tunnel slack are averaged over the *detected* falls (a missed fall has no
+  support), the fall excursion over all fall trials; ``_std`` is the sample
+  standard deviation, ``_max`` the worst case;
 - **worst-case margins**: the smallest ``slip_force_limit - peak support force``
   and ``wheel_speed_limit - peak wheel speed`` of any trial (>= 0: limits held);
 - **feasible**: no failed trial, every fall detected, no false trigger, no patient
@@ -25,6 +26,7 @@ no other feasible set beats on every objective (over all sets when none is feasi
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from pathlib import Path
@@ -35,6 +37,8 @@ import pandas as pd
 
 if TYPE_CHECKING:
     from sim.sweep import SweepPlan
+
+logger = logging.getLogger("sim.sweep")
 
 #: Objective name -> aggregated column (all minimised).
 OBJECTIVES: dict[str, str] = {
@@ -56,8 +60,8 @@ STAT_METRICS: dict[str, str] = {
     "detection_latency_s": "detected",
     "response_time_s": "detected",
     "critical_distance_m": "detected",
-    "peak_support_force_n": "fall",
-    "max_slack": "fall",
+    "peak_support_force_n": "detected",
+    "max_slack": "detected",
     "max_fall_excursion_m": "fall",
 }
 
@@ -249,7 +253,8 @@ def _rank(sets: pd.DataFrame, columns: list[str]) -> pd.Series:
 def _cell(v: Any, scale: float = 1.0, nd: int = 2) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
-    return f"{v * scale:.{nd}f}"
+    text = f"{v * scale:.{nd}f}"
+    return text[1:] if text.startswith("-") and float(text) == 0.0 else text
 
 
 def _pm(row: pd.Series, m: str, nd: int = 2) -> str:
@@ -257,7 +262,7 @@ def _pm(row: pd.Series, m: str, nd: int = 2) -> str:
     mean, std = row.get(f"{m}_mean"), row.get(f"{m}_std")
     if mean is None or not math.isfinite(mean):
         return "-"
-    return f"{mean * scale:.{nd}f}±{std * scale:.{nd}f}"
+    return f"{_cell(mean, scale, nd)}±{_cell(std, scale, nd)}"
 
 
 def _table(headers: list[str], rows: list[list[str]]) -> list[str]:
@@ -381,5 +386,10 @@ def consolidate(plan: SweepPlan, out: Path, figures: bool = True) -> tuple[pd.Da
     if figures and len(trials):
         from sim.sweep_figures import make_figures
 
-        figs = make_figures(plan, trials, sets, out / "figures")
+        try:  # a figure must never cost the sweep its tables
+            figs = make_figures(plan, trials, sets, out / "figures")
+        except Exception as e:
+            logger.warning("figures failed (tables and report are written): %s: %s", type(e).__name__, e)
+            report += f"\nFigures failed: {type(e).__name__}: {e}\n"
+            _atomic(out / "report.txt", lambda p: p.write_text(report, encoding="utf-8"))
     return trials, sets, report, figs

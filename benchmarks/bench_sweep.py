@@ -1,0 +1,130 @@
+"""Sweep throughput and scaling (issue #7).
+
+Prints
+
+* trial throughput: simulated seconds per wall second per core, from trials run one
+  after another in this process (the cost of one closed-loop trial of the real
+  controller on the in-memory simulator);
+* the sweep's scaling from 1 to N local worker processes (default 1 and 2): wall time,
+  trials per second, speed-up and parallel efficiency, the same sweep each time in
+  a fresh output folder (pool start-up included), and the utilisation (time inside
+  trials / (wall x workers): what start-up, consolidation and stragglers cost);
+* optionally the same on a Dask cluster (``--scheduler tcp://HOST:PORT``).
+
+::
+
+    python benchmarks/bench_sweep.py                  # 5 fall subjects x 2 rho, 200 Hz, full trials
+    python benchmarks/bench_sweep.py --quick          # 100 Hz, 5 s trials
+    python benchmarks/bench_sweep.py --workers 1 2 4 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from sim import sweep as sw
+
+
+def bench_spec(rate_hz: float, quick: bool, values: list[float], out: Path) -> sw.SweepSpec:
+    scen: dict[str, Any] = {"shipped": ["fall_S*"]}
+    if quick:
+        scen.update(fall_onset_s=3.0, after_onset_s=2.0)
+    return sw.spec_from_dict({
+        "sweep": {"name": "bench", "output": str(out)},
+        "scenarios": scen,
+        "base": {"control": {"rate_hz": rate_hz}},
+        "grid": {"qp.slack_weight_rho": values},
+    })
+
+
+def trial_throughput(spec: sw.SweepSpec, n: int) -> dict[str, float]:
+    """Serial trials in this process (after one warm-up trial)."""
+    tasks = sw.plan_sweep(spec).tasks
+    sw.execute_trial(tasks[0])
+    sim_s = wall = 0.0
+    for t in (tasks * (1 + n // len(tasks)))[:n]:
+        t0 = time.perf_counter()
+        row = sw.execute_trial(t)
+        wall += time.perf_counter() - t0
+        sim_s += row.get("sim_duration_s") or 0.0
+    return {"trials": n, "sim_s": sim_s, "wall_s": wall, "sim_s_per_wall_s_per_core": sim_s / wall,
+            "wall_s_per_trial": wall / n}
+
+
+def sweep_wall(spec: sw.SweepSpec, executor: Any, workers: int | None, out: Path) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    res = sw.run_sweep(spec, output=out, executor=executor, workers=workers, progress=False, figures=False)
+    wall = time.perf_counter() - t0
+    rows = res.trials
+    sim_s = float(rows["sim_duration_s"].sum())
+    busy = float(rows["trial_wall_s"].sum())
+    return {"executor": res.executor, "workers": res.workers, "trials": res.n_run, "failed": res.n_failed,
+            "wall_s": wall, "run_wall_s": res.wall_s, "sim_s": sim_s, "trials_per_s": res.n_run / wall,
+            "sim_s_per_wall_s": sim_s / wall, "sim_s_per_wall_s_per_core": sim_s / wall / res.workers,
+            "trial_cpu_s": busy}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="pool sizes to compare (default 1 2)")
+    p.add_argument("--rate-hz", type=float, default=200.0)
+    p.add_argument("--quick", action="store_true", help="100 Hz and 5 s trials")
+    p.add_argument("--values", type=float, nargs="+", default=[1e-3, 1.0], help="rho values (x 5 subjects)")
+    p.add_argument("--serial-trials", type=int, default=4, help="trials for the per-core throughput")
+    p.add_argument("--scheduler", help="also run on this Dask scheduler (tcp://HOST:PORT)")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    rate = 100.0 if args.quick else args.rate_hz
+    out: dict[str, Any] = {"cpus": os.cpu_count(), "loadavg_before": os.getloadavg(), "rate_hz": rate,
+                           "quick": args.quick}
+    with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
+        tmpd = Path(tmp)
+        spec = bench_spec(rate, args.quick, args.values, tmpd / "x")
+        out["trial"] = trial_throughput(spec, args.serial_trials)
+        out["scaling"] = []
+        for w in args.workers:
+            out["scaling"].append(sweep_wall(spec, "process", w, tmpd / f"w{w}"))
+        if args.scheduler:
+            ex = sw.make_executor("dask", scheduler=args.scheduler)
+            try:
+                out["dask"] = sweep_wall(spec, ex, None, tmpd / "dask")
+            finally:
+                ex.close()
+    base = out["scaling"][0]
+    for s in out["scaling"]:
+        s["speedup"] = base["wall_s"] / s["wall_s"]
+        s["efficiency"] = s["speedup"] / (s["workers"] / base["workers"])
+        s["utilisation"] = s["trial_cpu_s"] / (s["wall_s"] * s["workers"])
+    out["loadavg_after"] = os.getloadavg()
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return 0
+    t = out["trial"]
+    n_trials = out["scaling"][0]["trials"]
+    print(f"bench_sweep: {out['cpus']} CPUs, load average {out['loadavg_before'][0]:.1f} before / "
+          f"{out['loadavg_after'][0]:.1f} after; control at {rate:.0f} Hz, {n_trials} trials per sweep "
+          f"({'5 s quick trials' if args.quick else 'full shipped fall trials'})")
+    print(f"trial throughput (serial, this process): {t['sim_s_per_wall_s_per_core']:.2f} simulated s per wall s "
+          f"per core ({t['wall_s_per_trial']:.2f} s wall per trial of {t['sim_s'] / t['trials']:.1f} s)")
+    print("sweep scaling (process pool, fresh output folder each):")
+    print("  workers  wall [s]  trials/s  sim s/s  sim s/s/core  speed-up  efficiency  utilisation")
+    for s in out["scaling"]:
+        print(f"  {s['workers']:>7}  {s['wall_s']:8.1f}  {s['trials_per_s']:8.2f}  {s['sim_s_per_wall_s']:7.1f}  "
+              f"{s['sim_s_per_wall_s_per_core']:12.2f}  {s['speedup']:8.2f}  {s['efficiency']:10.2f}  "
+              f"{s['utilisation']:11.2f}")
+    if "dask" in out:
+        d = out["dask"]
+        print(f"dask ({d['workers']} threads): {d['wall_s']:.1f} s wall, {d['sim_s_per_wall_s']:.1f} sim s/s, "
+              f"{d['sim_s_per_wall_s_per_core']:.2f} per core")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
