@@ -23,8 +23,9 @@ def _series(records: Sequence[Record]) -> dict[str, np.ndarray]:
     vel = np.array([tr.get("walker_velocity_world", [0.0, 0.0]) for tr in truth])
     flag = np.array([r.get("state", "normal") != "normal" for r in records], dtype=float)
     torso = np.array([tr.get("torso_m", [np.nan, np.nan]) for tr in truth])
+    excursion = np.array([tr.get("fall_excursion_m", np.nan) for tr in truth])
     return {"t": t, "x": pose[:, 0], "y": pose[:, 1], "speed": np.hypot(vel[:, 0], vel[:, 1]), "flag": flag,
-            "torso_y": torso[:, 1]}
+            "torso_y": torso[:, 1], "excursion": excursion}
 
 
 def lateral_with_flag(records: Sequence[Record], path: Path, title: str = "") -> Path:
@@ -41,7 +42,9 @@ def lateral_with_flag(records: Sequence[Record], path: Path, title: str = "") ->
     ax2.set_ylabel("flag [0/1]")
     ax2.set_ylim(-0.1, 1.5)
     ax.set_title(title or "Lateral trajectory and trigger flag (thesis fig 7.6)")
-    fig.legend(loc="upper left", fontsize=8)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, loc="lower left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -67,18 +70,21 @@ def velocity_decay(records: Sequence[Record], t_trigger: float | None, path: Pat
     return path
 
 
-def tunnel_on_off(on: Sequence[Record], off: Sequence[Record], onset_s: float | None, path: Path) -> Path:
-    """Fig 8.2: the patient's lateral displacement with the tunnel on against off."""
+def tunnel_on_off(on: Sequence[Record], off: Sequence[Record], onset_s: float | None, path: Path,
+                  fall_limit_m: float | None = None) -> Path:
+    """Fig 8.2: the patient's fall excursion with the tunnel on against off."""
     fig, ax = plt.subplots(figsize=(7, 3.2))
     for recs, label, color in ((on, "tunnel on", "tab:blue"), (off, "tunnel off", "tab:red")):
         s = _series(recs)
-        ax.plot(s["t"], 100 * s["torso_y"], color=color, label=f"torso lateral, {label}")
+        ax.plot(s["t"], 100 * s["excursion"], color=color, label=f"torso excursion, {label}")
     ax.axhline(0.0, color="k", lw=0.8)
+    if fall_limit_m is not None:
+        ax.axhline(100 * fall_limit_m, color="gray", ls="--", lw=0.8, label="fallen")
     if onset_s is not None:
         ax.axvline(onset_s, color="gray", ls=":", label="fall onset")
         ax.set_xlim(onset_s - 2.0, onset_s + 5.0)
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("lateral displacement [cm]")
+    ax.set_ylabel("excursion along the fall [cm]")
     ax.set_title("Tunnel on against off (thesis fig 8.2)")
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -101,5 +107,6 @@ def run_figures(records: Sequence[Record], summary: dict[str, Any], outdir: str 
     if scenario.fall is not None:
         base = dataclasses.replace(cfg, trigger=dataclasses.replace(cfg.trigger, kind="none"))
         off = run_trial(scenario, base=base).records
-        paths.append(tunnel_on_off(records, off, scenario.fall.onset_s, out / "fig8_2_tunnel_on_off.png"))
+        paths.append(tunnel_on_off(records, off, scenario.fall.onset_s, out / "fig8_2_tunnel_on_off.png",
+                                   scenario.subject.fall_limit_m))
     return paths
