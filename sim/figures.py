@@ -28,6 +28,19 @@ def _series(records: Sequence[Record]) -> dict[str, np.ndarray]:
             "torso_y": torso[:, 1], "excursion": excursion}
 
 
+def _finish(fig: Any, ax: Any, path: Path, xlabel: str, ylabel: str, title: str, legend: bool = True) -> Path:
+    """Label, lay out, write the PNG and close: the tail every figure shares."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    if legend:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def lateral_with_flag(records: Sequence[Record], path: Path, title: str = "") -> Path:
     """Fig 7.6: lateral displacement of the walker along its forward travel, with the trigger flag."""
     s = _series(records)
@@ -60,14 +73,7 @@ def velocity_decay(records: Sequence[Record], t_trigger: float | None, path: Pat
     if t_trigger is not None:
         ax.axvline(t_trigger, color="k", ls="--", label="trigger")
         ax.set_xlim(t_trigger - 2.0, t_trigger + 3.0)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("speed [m/s]")
-    ax.set_title("Velocity after the trigger (thesis fig 8.1)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, "time [s]", "speed [m/s]", "Velocity after the trigger (thesis fig 8.1)")
 
 
 def tunnel_on_off(on: Sequence[Record], off: Sequence[Record], onset_s: float | None, path: Path,
@@ -83,14 +89,7 @@ def tunnel_on_off(on: Sequence[Record], off: Sequence[Record], onset_s: float | 
     if onset_s is not None:
         ax.axvline(onset_s, color="gray", ls=":", label="fall onset")
         ax.set_xlim(onset_s - 2.0, onset_s + 5.0)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("excursion along the fall [cm]")
-    ax.set_title("Tunnel on against off (thesis fig 8.2)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, "time [s]", "excursion along the fall [cm]", "Tunnel on against off (thesis fig 8.2)")
 
 
 def run_figures(records: Sequence[Record], summary: dict[str, Any], outdir: str | Path, cfg: Any,

@@ -26,13 +26,13 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from sim.patient import Fall, Segment, Subject
+from walker_qp.config import read_toml
 from walker_qp.errors import ScenarioError
 
 SEGMENT_KINDS = ("straight", "turn", "side_step", "stop")
@@ -121,12 +121,7 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario") -> Scenario
 def load_scenario(path: str | Path) -> Scenario:
     """Load a scenario TOML file (errors name the file and the key)."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError as e:
-        raise ScenarioError(f"scenario file not found: {p}") from e
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{p}: not valid TOML: {e}") from e
+    data = read_toml(p, ScenarioError, "scenario file")
     try:
         return scenario_from_dict(data, p.stem)
     except ScenarioError as e:

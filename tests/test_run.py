@@ -72,3 +72,13 @@ def test_core_imports_neither_hw_nor_sim():
                 names = [node.module]
             for n in names:
                 assert n.split(".")[0] not in {"hw", "sim"}, f"{path} imports {n}"
+
+
+def test_plot_writes_the_thesis_figures(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    s = run_json(capsys, "--backend", "memory", "--scenario", "sim/scenarios/fall_S1.toml", "--log",
+                 str(tmp_path / "f.mcap"), "--plot", str(tmp_path / "fig"))
+    names = sorted(Path(p).name for p in s["figures"])
+    assert names == ["fig7_6_lateral_trigger.png", "fig8_1_velocity_decay.png", "fig8_2_tunnel_on_off.png"]
+    for p in s["figures"]:
+        assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and Path(p).stat().st_size > 10_000
+    assert s["triggered_at_s"] is not None and not s["patient_fell"]

@@ -341,14 +341,21 @@ def load_config(path: str | Path | None = None) -> WalkerConfig:
     """
     if path is None:
         return validate(WalkerConfig())
+    return from_dict(WalkerConfig, read_toml(path, ConfigError, "config file"))
+
+
+def read_toml(path: str | Path, error: type[Exception], what: str) -> dict[str, Any]:
+    """Parse a TOML file, turning a missing file or bad syntax into ``error`` naming the file.
+
+    The one reader for config, scenario and sweep-spec files.
+    """
     p = Path(path)
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError as e:
-        raise ConfigError(f"config file not found: {p}") from e
+        raise error(f"{what} not found: {p}") from e
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML: {e}") from e
-    return from_dict(WalkerConfig, data)
+        raise error(f"{p}: not valid TOML: {e}") from e
 
 
 def describe(cfg: Any = None) -> list[tuple[str, Any, str, str]]:
