@@ -1,44 +1,68 @@
 """Generated subjects: N simulated patients drawn with a seed within the ranges of
 the shipped five (``sim/scenarios/fall_S1..S5``), and their fall and no-fall trials.
 
-The shipped five are thesis-like (fig 7.6, 8.2): 58-85 kg, pendulum 0.92-1.08 m,
-body-weight support 0.87-0.89, 0.30-0.45 m/s, stride 1.0-1.3 s, sway 22-32 mm,
-skew 0-0.2, asymmetry -0.2..0.25, falling sideways after about 3.8-4.0 m of
-straight walking.  :data:`RANGES` holds those bounds; a generated subject draws
-every attribute uniformly inside them, so a sweep on many generated subjects
-stays in the population the thesis tested and the shipped scenarios describe.
+The shipped five are the thesis-like subjects (fig 7.6, 8.2).  :data:`RANGES`
+holds, for every varied attribute (mass, pendulum length, body-weight support,
+speed, stride time, sway amplitude, skew, asymmetry), its (min, max) over those
+five files -- read from them, so the generated population follows any retuning
+of the shipped subjects.  A generated subject draws every attribute uniformly
+inside them; the attributes not varied keep the shipped subjects' value (they
+are the same in all five) or the :class:`~sim.patient.Subject` default.
 
-Fall trials mirror the shipped ``fall_S*`` (straight walk, fall after
-:data:`FALL_DISTANCE_M`, 5 s after the onset); no-fall trials cycle through the
-shipped no-fall paths (straight, turns, slalom, side steps, stop-start), with
-the path speeds scaled to the subject's own speed.
+Fall trials mirror the shipped ``fall_S*`` (straight walk, fall after a distance
+within :data:`FALL_DISTANCE_M`, :data:`AFTER_FALL_S` simulated after the onset);
+no-fall trials cycle through the shipped no-fall paths (straight, turns, slalom,
+side steps, stop-start), with the path speeds scaled to the subject's own speed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
 
 from sim.patient import Fall, Segment, Subject
-from sim.scenario import FALL_DIRECTIONS, Scenario
+from sim.scenario import FALL_DIRECTIONS, Scenario, shipped
 
-#: (low, high) of each Subject attribute over the shipped five subjects.
-RANGES: dict[str, tuple[float, float]] = {
-    "mass_kg": (58.0, 85.0),
-    "pendulum_length_m": (0.92, 1.08),
-    "body_weight_support": (0.87, 0.89),
-    "speed_mps": (0.30, 0.45),
-    "stride_time_s": (1.0, 1.3),
-    "sway_amplitude_m": (0.022, 0.032),
-    "sway_skew": (0.0, 0.2),
-    "sway_asymmetry": (-0.2, 0.25),
-}
+#: The Subject attributes a generated subject varies.
+VARIED = ("mass_kg", "pendulum_length_m", "body_weight_support", "speed_mps", "stride_time_s",
+          "sway_amplitude_m", "sway_skew", "sway_asymmetry")
+SHIPPED_FIVE = tuple(f"fall_S{i}" for i in range(1, 6))
 
-#: Distance walked before the fall onset in the shipped fall trials [m] (3.75-3.97 m).
-FALL_DISTANCE_M = (3.75, 3.97)
+
+def _shipped_five() -> list[Scenario]:
+    return [shipped(n) for n in SHIPPED_FIVE]
+
+
+def _ranges(scs: Sequence[Scenario]) -> dict[str, tuple[float, float]]:
+    return {k: (float(min(getattr(s.subject, k) for s in scs)), float(max(getattr(s.subject, k) for s in scs)))
+            for k in VARIED}
+
+
+def _common(scs: Sequence[Scenario]) -> dict[str, object]:
+    """Attributes (not varied) that all five share: a generated subject keeps them."""
+    out: dict[str, object] = {}
+    for f in dataclasses.fields(Subject):
+        if f.name in VARIED or f.name == "name":
+            continue
+        vals = {getattr(s.subject, f.name) for s in scs}
+        if len(vals) == 1:
+            out[f.name] = vals.pop()
+    return out
+
+
+_FIVE = _shipped_five()
+#: (low, high) of each varied Subject attribute over the shipped five subjects.
+RANGES: dict[str, tuple[float, float]] = _ranges(_FIVE)
+#: Shared attributes of the shipped five (collapse, stumble, fall limit, interaction, ...).
+COMMON: dict[str, object] = _common(_FIVE)
+#: Distance walked before the fall onset in the shipped fall trials [m].
+FALL_DISTANCE_M: tuple[float, float] = (
+    round(min(s.fall.onset_s * s.subject.speed_mps for s in _FIVE if s.fall), 3),
+    round(max(s.fall.onset_s * s.subject.speed_mps for s in _FIVE if s.fall), 3))
 #: Time simulated after the fall onset, as in the shipped fall trials [s].
-AFTER_FALL_S = 5.0
+AFTER_FALL_S: float = round(max(s.total_duration_s - s.fall.onset_s for s in _FIVE if s.fall), 3)
 
 NOFALL_KINDS = ("walk_straight", "turn_left", "turn_right", "slalom", "side_steps", "stop_start")
 SCENARIO_KINDS = ("fall", "nofall")
@@ -55,7 +79,7 @@ def generate_subjects(n: int, seed: int = 0, prefix: str = "G") -> list[Subject]
     subjects = []
     for i in range(n):
         attrs = {k: float(round(rng.uniform(lo, hi), 4)) for k, (lo, hi) in RANGES.items()}
-        subjects.append(Subject(name=f"{prefix}{seed}-{i + 1}", **attrs))
+        subjects.append(Subject(name=f"{prefix}{seed}-{i + 1}", **COMMON, **attrs))  # type: ignore[arg-type]
     return subjects
 
 
@@ -132,5 +156,6 @@ def ranges_of(subjects: Sequence[Subject]) -> dict[str, tuple[float, float]]:
     return {k: (min(getattr(s, k) for s in subjects), max(getattr(s, k) for s in subjects)) for k in RANGES}
 
 
-__all__ = ["AFTER_FALL_S", "FALL_DISTANCE_M", "NOFALL_KINDS", "RANGES", "SCENARIO_KINDS", "fall_scenario",
-           "generate_scenarios", "generate_subjects", "nofall_scenario", "ranges_of", "subject_table"]
+__all__ = ["AFTER_FALL_S", "COMMON", "FALL_DISTANCE_M", "NOFALL_KINDS", "RANGES", "SCENARIO_KINDS", "VARIED",
+           "fall_scenario", "generate_scenarios", "generate_subjects", "nofall_scenario", "ranges_of",
+           "subject_table"]

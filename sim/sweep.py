@@ -15,7 +15,7 @@ Ray (``--ray``, if installed).  Spec schema (all tables optional but one of
     seed = 0                      # seeds random / Latin-hypercube sampling and the repetitions' seeds
     triggers = ["sgc", "safety_zone"]   # trigger.kind values compared (crossed with the parameters)
     config = "walker.toml"        # base WalkerConfig file (relative to the spec)
-    deterministic = true          # no wall-clock QP deadline in the sweep (see below)
+    deterministic = true          # no wall-clock QP deadline in the sweep (see below); false: the real-time one
 
     [scenarios]
     shipped = ["fall_S*"]         # stems of sim/scenarios files; "*" globs
@@ -560,9 +560,10 @@ def plan_sweep(spec: SweepSpec) -> SweepPlan:
         On the first (parameter set, scenario) the config rejects, naming both.
     """
     sets = param_sets(spec)
-    base_over = dict(spec.base_overrides)
-    if spec.deterministic:
-        base_over = _deep_merge({"qp": {"solve_deadline_us": 1e6}}, base_over)
+    # deterministic: no wall-clock solve deadline (sim.trials.trial_config lifts it too); otherwise the
+    # real-time deadline of the base config, as on the walker (results then depend on machine load)
+    deadline = 1e6 if spec.deterministic else (spec.base_config or WalkerConfig()).qp.solve_deadline_us
+    base_over = _deep_merge({"qp": {"solve_deadline_us": deadline}}, dict(spec.base_overrides))
     keys = list(dict.fromkeys([*KEY_PARAMS, *spec.swept]))
     tasks = []
     for ps in sets:

@@ -29,6 +29,7 @@ from sim import sweep as sw  # noqa: E402
 from sim.scenario import shipped  # noqa: E402
 from sim.sweep_report import aggregate, pareto_front, trials_table  # noqa: E402
 from sim.trials import TrialResult, trial_config  # noqa: E402
+from walker_qp.config import WalkerConfig  # noqa: E402
 
 CI_SPEC = Path(sim.__file__).parent / "sweeps" / "ci_small.toml"
 EXAMPLE_SPEC = Path(sim.__file__).parent / "sweeps" / "example_rho.toml"
@@ -162,9 +163,12 @@ def test_latin_hypercube_and_random_sampling():
 
 def test_generated_subjects_stay_within_the_shipped_five():
     five = [shipped(f"fall_S{i}").subject for i in range(1, 6)]
+    assert set(subjects.RANGES) == set(subjects.VARIED)
     for k, (lo, hi) in subjects.RANGES.items():
         assert min(getattr(s, k) for s in five) == pytest.approx(lo)
         assert max(getattr(s, k) for s in five) == pytest.approx(hi)
+    for k, v in subjects.COMMON.items():  # what the five share, a generated subject keeps
+        assert all(getattr(s, k) == v for s in subjects.generate_subjects(3, seed=1))
     gen = subjects.generate_subjects(40, seed=7)
     assert gen == subjects.generate_subjects(40, seed=7) and gen != subjects.generate_subjects(40, seed=8)
     for k, (lo, hi) in subjects.ranges_of(gen).items():
@@ -198,8 +202,10 @@ def test_trial_ids_and_seeds(tmp_path: Path):
     bigger = sw.plan_sweep(fake_spec(tmp_path, sweep={"repetitions": 3, "seed": 5},
                                      grid={"qp.slack_weight_rho": [1.0, 4.0, 13.0, 20.0]}))
     assert {t.trial_id for t in plan.tasks} < {t.trial_id for t in bigger.tasks}
-    # deterministic mode switches the wall-clock deadline off
+    # deterministic mode switches the wall-clock deadline off; deterministic = false keeps the real-time one
     assert all(t.overrides["qp"]["solve_deadline_us"] == 1e6 for t in plan.tasks)
+    rt = sw.plan_sweep(fake_spec(tmp_path, sweep={"deterministic": False}))
+    assert {t.overrides["qp"]["solve_deadline_us"] for t in rt.tasks} == {WalkerConfig().qp.solve_deadline_us}
 
 
 # --------------------------------------------------------------------------- resume, failures, aggregates
