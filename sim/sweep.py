@@ -781,7 +781,10 @@ class DaskExecutor:
         if isinstance(client_or_address, Client):
             self.client, self._own = client_or_address, False
         else:
-            self.client, self._own = Client(client_or_address, timeout="30s"), True
+            try:
+                self.client, self._own = Client(client_or_address, timeout="30s"), True
+            except (OSError, TimeoutError, ValueError) as e:
+                raise WalkerError(f"cannot reach the Dask scheduler at {client_or_address}: {e}") from e
         self.address = self.client.scheduler.address
         self._futures: list[Any] = []
 
