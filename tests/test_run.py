@@ -82,3 +82,12 @@ def test_plot_writes_the_thesis_figures(tmp_path: Path, capsys: pytest.CaptureFi
     for p in s["figures"]:
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and Path(p).stat().st_size > 10_000
     assert s["triggered_at_s"] is not None and not s["patient_fell"]
+
+
+def test_unstable_admittance_is_refused_at_start_up(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """Ch. 5: J, b outside the exact Routh-Hurwitz region of the configured loop exit non-zero."""
+    bad = tmp_path / "unstable.toml"
+    bad.write_text("[admittance]\nmass_kg = 60.0\ndamping_ns_m = 3.0\n")
+    assert run_mod.main(["--config", str(bad), "--backend", "memory", "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "unstable" in err and "b > 5.003" in err
