@@ -70,7 +70,6 @@ import os
 import socket
 import sys
 import time
-import tomllib
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -82,7 +81,7 @@ import numpy as np
 from sim.scenario import Scenario, load_scenario, shipped_scenarios
 from sim.subjects import SCENARIO_KINDS, generate_scenarios
 from sim.trials import run_trial, trial_config
-from walker_qp.config import TriggerConfig, WalkerConfig, load_config
+from walker_qp.config import TriggerConfig, WalkerConfig, load_config, read_toml
 from walker_qp.errors import ConfigError, WalkerError
 
 logger = logging.getLogger("sim.sweep")
@@ -415,12 +414,7 @@ def spec_from_dict(data: dict[str, Any], base_dir: Path | str = ".", name: str =
 def load_spec(path: str | Path) -> SweepSpec:
     """Load a sweep spec TOML file (errors name the file and the key)."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError as e:
-        raise SweepSpecError(f"sweep spec not found: {p}") from e
-    except tomllib.TOMLDecodeError as e:
-        raise SweepSpecError(f"{p}: not valid TOML: {e}") from e
+    data = read_toml(p, SweepSpecError, "sweep spec")
     try:
         return spec_from_dict(data, p.parent, p.stem)
     except WalkerError as e:
