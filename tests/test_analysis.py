@@ -149,10 +149,10 @@ def test_jittered_timestamps_are_resampled_and_still_fit(tmp_path: Path) -> None
     assert fit.model.wn_rad_s == pytest.approx(WN, abs=0.05)
 
 
-def test_mcap_cycle_log_is_refused_with_a_clear_message(tmp_path: Path) -> None:
+def test_truncated_mcap_cycle_log_is_a_clear_error(tmp_path: Path) -> None:
     log = tmp_path / "run.mcap"
     log.write_bytes(sysid.MCAP_MAGIC + b"0\r\n\n")
-    with pytest.raises(sysid.StepDataError, match="CSV"):
+    with pytest.raises(sysid.StepDataError, match="MCAP"):
         sysid.load_cycle_log(log)
 
 
@@ -385,3 +385,15 @@ def test_python_dash_m_entry_point() -> None:
     cmd = [sys.executable, "-m", "walker_qp.analysis", "stability"]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=root, env=env).stdout
     assert "b > 42.7" in out and "b > 5.003" in out and "18.058 dB" in out and "Verdict: stable" in out
+
+
+def test_fit_from_an_mcap_cycle_log_recovers_the_plant(tmp_path):
+    """The cycle log run writes is an identification record: eq 5.3 fitted to u_cmd -> velocity."""
+    from walker_qp import run as run_mod
+
+    log = tmp_path / "walk.mcap"
+    assert run_mod.main(["--backend", "memory", "--scenario", "sim/scenarios/fall_S1.toml", "--log", str(log),
+                         "--no-progress", "--json"]) == 0
+    fit = sysid.fit_step(sysid.load_cycle_log(log))
+    assert fit.model.zeta == pytest.approx(0.17, abs=0.01)
+    assert fit.model.wn_rad_s == pytest.approx(10.64, abs=0.3)

@@ -204,12 +204,38 @@ def load_step_csv(path: str | Path, columns: Mapping[str, str] | None = None) ->
     return _uniform(data[:, 0], data[:, 1], data[:, 2])
 
 
-def load_cycle_log(path: str | Path, columns: Mapping[str, str] | None = None) -> StepRecord:
-    """Read a step record from a controller cycle log.
+def cycle_log_record(cycles: list[dict], axis: int = 0) -> StepRecord:
+    """Reference and measured velocity of one base axis from cycle records.
 
-    For now a cycle log is read as a CSV export with the columns of
-    :func:`load_step_csv`; the MCAP log the main loop writes is not decoded
-    yet (its message schema is not fixed), and is refused with a clear error.
+    ``v_ref`` is the twist the controller sent (``u_cmd``, held until the next
+    cycle: the input of eq 5.3); ``v_meas`` is the measured platform velocity in
+    the base frame: the simulator's ground truth when the log has one, otherwise
+    the finite difference of the odometry pose (noisy: the fit's residual says so).
+    """
+    if len(cycles) < 10:
+        raise StepDataError(f"need at least 10 cycles, got {len(cycles)}")
+    try:
+        t = np.array([c["t_s"] for c in cycles], dtype=float)
+        v_ref = np.array([c["u_cmd"][axis] for c in cycles], dtype=float)
+    except (KeyError, IndexError, TypeError) as e:
+        raise StepDataError(f"cycle records lack t_s/u_cmd ({e})") from e
+    if all("truth" in c and "walker_velocity_world" in c["truth"] for c in cycles):
+        vw = np.array([c["truth"]["walker_velocity_world"] for c in cycles], dtype=float)
+        psi = np.array([c["truth"]["walker_pose"][2] for c in cycles], dtype=float)
+    else:
+        pose = np.array([c["pose"] for c in cycles], dtype=float)
+        vw = np.gradient(pose[:, :2], t, axis=0)
+        psi = pose[:, 2]
+    c, s = np.cos(psi), np.sin(psi)
+    v_base = np.stack([c * vw[:, 0] + s * vw[:, 1], -s * vw[:, 0] + c * vw[:, 1]], axis=1)
+    # the command of cycle k acts over [t_k, t_k+1): measure at the end of that interval
+    return _uniform(t[:-1], v_ref[:-1], v_base[1:, axis])
+
+
+def load_cycle_log(path: str | Path, columns: Mapping[str, str] | None = None, axis: int = 0) -> StepRecord:
+    """Read a step record from a controller cycle log: the MCAP log ``run`` writes
+    (:func:`cycle_log_record` on its ``/walker/cycle`` channel), or a CSV export with
+    the columns of :func:`load_step_csv`.
     """
     p = Path(path)
     try:
@@ -218,10 +244,13 @@ def load_cycle_log(path: str | Path, columns: Mapping[str, str] | None = None) -
     except FileNotFoundError as e:
         raise StepDataError(f"cycle log not found: {p}") from e
     if magic == MCAP_MAGIC:
-        raise StepDataError(
-            f"{p}: MCAP cycle logs are not decoded yet; export the columns "
-            f"{', '.join(CANONICAL_COLUMNS)} to CSV and pass that file"
-        )
+        from walker_qp.cyclelog import read_cycles
+
+        try:
+            cycles = read_cycles(p)
+        except Exception as e:  # a truncated or foreign MCAP file
+            raise StepDataError(f"{p}: cannot read the MCAP cycle log: {e}") from e
+        return cycle_log_record(cycles, axis)
     return load_step_csv(p, columns)
 
 
