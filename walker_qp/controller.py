@@ -141,7 +141,6 @@ class Controller:
         self.u_prev = np.zeros(3)
         self.stats = ControllerStats()
         self.record: dict[str, Any] = {}
-        self._last_t: float | None = None
 
     # -- validation -------------------------------------------------------------
     def _validate(self, meas: Measurement) -> tuple[Array, Array | None, list[str]]:
