@@ -58,26 +58,23 @@ CAN_ERR_TX_TIMEOUT, CAN_ERR_LOSTARB, CAN_ERR_CRTL, CAN_ERR_PROT = 0x001, 0x002, 
 CAN_ERR_TRX, CAN_ERR_ACK, CAN_ERR_BUSOFF, CAN_ERR_BUSERROR, CAN_ERR_RESTARTED = 0x010, 0x020, 0x040, 0x080, 0x100
 
 
+#: (mask, value, state) of the CiA 402 statusword 0x6041 (CiA 402 table 30), checked in order.
+CIA402_STATES: tuple[tuple[int, int, str], ...] = (
+    (0x4F, 0x08, "fault"),
+    (0x4F, 0x0F, "fault_reaction_active"),
+    (0x4F, 0x40, "switch_on_disabled"),
+    (0x6F, 0x21, "ready_to_switch_on"),
+    (0x6F, 0x23, "switched_on"),
+    (0x6F, 0x27, "operation_enabled"),
+    (0x6F, 0x07, "quick_stop_active"),
+    (0x4F, 0x00, "not_ready_to_switch_on"),
+)
+
+
 def cia402_state(statusword: int) -> str:
     """CiA 402 drive state from the statusword 0x6041 (masks of CiA 402 table 30)."""
     sw = int(statusword)
-    if sw & 0x4F == 0x08:
-        return "fault"
-    if sw & 0x4F == 0x0F:
-        return "fault_reaction_active"
-    if sw & 0x4F == 0x40:
-        return "switch_on_disabled"
-    if sw & 0x6F == 0x21:
-        return "ready_to_switch_on"
-    if sw & 0x6F == 0x23:
-        return "switched_on"
-    if sw & 0x6F == 0x27:
-        return "operation_enabled"
-    if sw & 0x6F == 0x07:
-        return "quick_stop_active"
-    if sw & 0x4F == 0x00:
-        return "not_ready_to_switch_on"
-    return "unknown"
+    return next((name for mask, value, name in CIA402_STATES if sw & mask == value), "unknown")
 
 
 #: Statusword a drive reports in each state (remote bit 9 set).
