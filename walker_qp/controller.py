@@ -26,7 +26,7 @@ from walker_qp.kinematics import Kinematics
 from walker_qp.log import RateLimitedLog
 from walker_qp.safety_filter import SafetyFilter, TunnelInputs, enforce_hard_limits
 from walker_qp.triggers import SafetyZone, TriggerInputs, make_trigger
-from walker_qp.tunnel import closed_form_velocity, drag_anchor, support_force
+from walker_qp.tunnel import drag_anchor, support_force
 from walker_qp.types import Command, Measurement
 
 Array = NDArray[np.float64]
@@ -265,16 +265,8 @@ class Controller:
         u_ref = self.admittance.reference(self.u_prev, wrench)
         vel_cmd_world = r @ self.u_prev[:2]
         tunnel = self._tunnel_inputs(pos, vel_cmd_world, force_world, heading)
-        candidate = None
-        if tunnel is not None:
-            v_next = closed_form_velocity(tunnel.force_n, tunnel.velocity_mps, tunnel.position_m, tunnel.anchor_m,
-                                          cfg.admittance.mass_kg, cfg.admittance.damping_ns_m,
-                                          tunnel.damping_ns_m, tunnel.stiffness_n_m, self.dt_s)
-            rt = rot2(tunnel.heading_rad).T
-            candidate = np.array([*(rt @ v_next), u_ref[2]])
-
         t = self.kin.wheel_matrix(self.odometry.alphas_rad, self._t)
-        res = self.filter.filter(u_ref, self.u_prev, t, tunnel, candidate)
+        res = self.filter.filter(u_ref, self.u_prev, t, tunnel)
         if res.source == "fallback":
             self.stats.fallbacks += 1
             key = res.reason.split(":")[0]

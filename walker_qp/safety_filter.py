@@ -34,7 +34,14 @@ from numpy.typing import NDArray
 from solvers import Backend, Problem
 from solvers.base import INF
 from walker_qp.config import WalkerConfig
-from walker_qp.tunnel import polygon_apothem, polygon_normals, support_force_gain, tunnel_gain, tunnel_rhs
+from walker_qp.tunnel import (
+    closed_form_velocity,
+    polygon_apothem,
+    polygon_normals,
+    support_force_gain,
+    tunnel_gain,
+    tunnel_rhs,
+)
 
 Array = NDArray[np.float64]
 
@@ -309,7 +316,7 @@ class SafetyFilter:
         Parameters
         ----------
         candidate
-            What the fallback steers to (defaults to ``u_ref``).
+            What the fallback steers to (default: :meth:`fallback_target`).
         """
         b = self.builder
         t0 = time.perf_counter()
@@ -341,7 +348,7 @@ class SafetyFilter:
                     reason = f"hard row violated: {viol:.2e} > {self.tol:.0e}"
         if reason:
             res.source, res.reason = "fallback", reason
-            target = u_ref if candidate is None else candidate
+            target = self.fallback_target(u_ref, tunnel) if candidate is None else candidate
             u_cmd = self.fallback(np.array(target, dtype=float), np.array(u_prev, dtype=float))
         else:
             assert sol is not None
@@ -349,3 +356,15 @@ class SafetyFilter:
             res.slack_n = np.array(sol.x[3:5])
         res.command, res.scale = enforce_hard_limits(u_cmd, t, b.w_max, poly_a, poly_h)
         return res
+
+    def fallback_target(self, u_ref: Array, tunnel: TunnelInputs | None) -> Array:
+        """What the fallback steers to: the closed-form tunnel law (eqs 7.26-7.29) while the
+        tunnel is on, the admittance reference otherwise; computed only when a solve is rejected."""
+        if tunnel is None:
+            return np.array(u_ref, dtype=float)
+        adm = self.cfg.admittance
+        v_next = closed_form_velocity(tunnel.force_n, tunnel.velocity_mps, tunnel.position_m, tunnel.anchor_m,
+                                      adm.mass_kg, adm.damping_ns_m, tunnel.damping_ns_m, tunnel.stiffness_n_m,
+                                      self.builder.dt_s)
+        c, s = math.cos(tunnel.heading_rad), math.sin(tunnel.heading_rad)
+        return np.array([c * v_next[0] + s * v_next[1], -s * v_next[0] + c * v_next[1], u_ref[2]])
