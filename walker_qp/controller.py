@@ -24,7 +24,8 @@ from walker_qp.estimation import KalmanBank, Odometry, StateEstimator, torso_noi
 from walker_qp.fall_prevention import FallPrevention, SpeedObserver, TunnelState
 from walker_qp.kinematics import Kinematics
 from walker_qp.log import RateLimitedLog
-from walker_qp.safety_filter import FilterResult, SafetyFilter, TunnelInputs, enforce_hard_limits, make_backend
+from walker_qp.safety_filter import FilterResult, SafetyFilter, TunnelInputs, make_backend
+from walker_qp.stop import StopStep
 from walker_qp.triggers import SafetyZone, TriggerInputs, make_trigger
 from walker_qp.tunnel import drag_anchor, support_force
 from walker_qp.types import Command, Measurement
@@ -153,6 +154,10 @@ class Controller:
         self.admittance = Admittance(cfg.admittance, self.dt_s)
         self.solver = solver if solver is not None else make_solver(cfg)
         self.filter = SafetyFilter(cfg, self.solver)
+        # the safe stop's step: deceleration bound and wheel box in one problem (walker_qp.stop)
+        self.stop_step = StopStep(
+            cfg.limits.wheel_speed_max_mps, cfg.control.decel_mps2 * self.dt_s, cfg.geometry.asoc_distance_l_m
+        )
         # the walker's Kalman filters (eqs 6.4-6.9) and the torso's, through the interaction model of
         # section 5.2: the reading p_walker + F/K + (b/K) v_walker sees p + (b/K) v of the torso.
         # ``kalman="schedule"`` runs them as one precomputed-gain bank each (same numbers as filterpy,
@@ -300,8 +305,15 @@ class Controller:
     def _safe_stop(self, t_s: float, faults: list[str], t_start: float) -> Command:
         """Decelerate towards rest within the slip/decel bound and the wheel box."""
         t = self.odometry.frame.t
-        u = self.filter.fallback(np.zeros(3), self.u_prev)
-        u, _ = enforce_hard_limits(u, t, self.cfg.limits.wheel_speed_max_mps)
+        u = self.stop_step(self.u_prev, t)  # within the deceleration bound and the wheel box at the casters now
+        if self.stop_step.last == "box_first":  # no command satisfies both here: the wheel box won
+            faults = [*faults, "stop_decel_exceeded"]
+            self._count("stop_decel_exceeded")
+            self.log.warning(
+                "stop_decel",
+                "t=%.3f: the casters turned too far for a stop within the deceleration bound; wheel box kept",
+                t_s,
+            )
         self.u_prev = u
         self.stats.cycles += 1
         self.stats.stop_cycles += 1
