@@ -388,6 +388,7 @@ def soak(
         "log_path": None if tmp else str(log_path),
         **log.stats(),
         "controller_faults": summary["faults"],
+        "stop_steps": dict(controller.stop_step.counts),
         "fallbacks": summary["fallbacks"],
         "false_triggers": summary["false_triggers"],
         "tethered_cycles": backend.tethered,
@@ -455,6 +456,11 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  false triggers {r['false_triggers']} (no fall in a soak), fallbacks {r['fallbacks']}, "
             f"patient stepped back to the walker {r['tethers']} times ({r['tethered_cycles']} cycles standing)"
+        )
+        st = r["stop_steps"]
+        print(
+            f"  stop cycles: {st['ramp']} plain ramp, {st['projected']} re-directed into the wheel box at "
+            f"the deceleration bound, {st['box_first']} where no command could keep both (wheel box kept)"
         )
         print(f"  cycle log: {r['log_messages_written']} messages, dropped {r['log_dropped']}, error {r['log_error']}")
         for f in r["failures"]:
