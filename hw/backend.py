@@ -62,6 +62,10 @@ EMCY_CODE = {
     "deadline": "Software",
     "qp_fallback": "Software",
     "internal_error": "InternalSoftware",
+    "masquerade": "Communication",
+    "estop_silent": "HeartbeatError",
+    "stop_decel_exceeded": "Software",
+    "frame_late": "Communication",
 }
 
 
@@ -72,6 +76,14 @@ class SimNode(Protocol):
     def stop(self) -> None: ...
     def reset(self) -> None: ...
     def truth(self) -> dict[str, Any]: ...
+
+
+#: Longest wait for an in-process simulated node's answer to a SYNC [s]: a bound for a stalled
+#: machine, not a timing assumption (the wait ends as soon as the node has answered).
+SIM_ANSWER_TIMEOUT_S = 2.0
+#: Longest wait, once that node has answered, for the frames it sent to be received [s] (they are on
+#: the bus already; only a broken receive path, which the watchdogs report, makes this wait run out).
+SIM_DELIVERY_TIMEOUT_S = 0.5
 
 
 class CanBackend(WalkerBackend):
@@ -207,6 +219,7 @@ class CanBackend(WalkerBackend):
         self._t0_wall = 0.0
         self._sync_wall = 0.0
         self._late_now = False
+        self._late_frames: list[str] = []  # this cycle's frames that missed the wait (the previous value is used)
         self.frames_late = 0
         self.faults_by_kind: dict[str, int] = {}
         self.fault_details: dict[str, str] = {}
@@ -256,9 +269,18 @@ class CanBackend(WalkerBackend):
         self._syncs += 1
         self._vtime = self._syncs * self.dt_s
         self._sync_wall = time.monotonic()
-        self.port.send("SYNC")
+        answer = self._answer_seq()
+        if not self.port.send("SYNC"):
+            answer = None  # no SYNC went out: no answer to wait for
         if timeout_s is None:
             timeout_s = self._rx_timeout()
+        if answer is not None and expected:
+            # in-process simulated walker (SYNC-driven): wait on its answer, not on a guessed timeout, so a
+            # loaded machine never makes a frame late; what it withheld (an injected fault) is missing at once
+            sent = self.node.answered(answer, SIM_ANSWER_TIMEOUT_S)  # type: ignore[union-attr]
+            if sent is not None:
+                self.receiver.withdraw(set(expected) - sent)
+                timeout_s = max(timeout_s, SIM_DELIVERY_TIMEOUT_S)  # what it sent is already on the bus
         missing = self.receiver.wait(timeout_s) if expected else set()
         if (missing or not expected) and self.pacer is None:
             # nothing (or not everything) answers: keep at most one SYNC per period so a node that is still booting,
@@ -267,12 +289,20 @@ class CanBackend(WalkerBackend):
             if rest > 0:
                 time.sleep(rest)
         self.frames_late += len(missing)
+        self._late_frames = sorted(missing)
         for n in self.required:
             if n in missing:
                 self._chronic[n] = self._chronic.get(n, 0) + 1
             elif self._arrived(n):
                 self._chronic.pop(n, None)
         return not missing
+
+    def _answer_seq(self) -> int | None:
+        """The simulated node's answer count before this SYNC, when it answers SYNCs in this process."""
+        node = self.node
+        if node is None or self.realtime or getattr(node, "mode", "") != "sync" or not hasattr(node, "answered"):
+            return None
+        return int(node.answer_seq)  # type: ignore[attr-defined]
 
     def _rx_timeout(self, startup: bool = False) -> float:
         """How long to wait for a cycle's frames: ``can.rx_timeout_s``, at most half a period with --realtime."""
@@ -313,6 +343,7 @@ class CanBackend(WalkerBackend):
             self.pacer.lateness_s.clear()
             self.pacer.cycles = self.pacer.late_cycles = self.pacer.skipped = 0
         self.frames_late = 0  # start-up answers are not late: the nodes were still coming up
+        self._late_frames = []
         self._chronic.clear()
         self._t0_sync = self._syncs
         self._t0_wall = self._sync_wall
@@ -372,6 +403,13 @@ class CanBackend(WalkerBackend):
         if self._late_now:
             faults.append("deadline")
             v.details.setdefault("deadline", "SYNC sent late")
+        if self._late_frames:  # counted, not a stop: the value is one cycle old; `stale` stops at stale_after_s
+            faults.append("frame_late")
+            v.details.setdefault(
+                "frame_late",
+                f"{', '.join(self._late_frames)} not arrived within the cycle's wait "
+                f"({self._rx_timeout() * 1e3:.1f} ms after the SYNC): the previous value used",
+            )
         kinds = set(faults) | ({"stale"} if v.age_s > self.cfg.control.stale_after_s else set())
         for f in kinds:
             self.faults_by_kind[f] = self.faults_by_kind.get(f, 0) + 1

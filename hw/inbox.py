@@ -149,6 +149,7 @@ class Inbox:
         self.echo_filter = False
         self._echo: Counter[tuple[int, bytes]] = Counter()
         self._pending: set[int] = set()
+        self._withdrawn: set[int] = set()  # expected, but their sender said they are not coming (withdraw)
         self._event = threading.Event()
         self._lock = threading.Lock()
 
@@ -156,6 +157,14 @@ class Inbox:
     def stream(self, frame_id: int) -> tuple[_Spec, Latest] | None:
         """The accepted stream of ``frame_id`` (None: not one this side listens to)."""
         return self._by_id.get(frame_id)
+
+    def _heard(self, frame_id: int) -> None:
+        """A frame of ``frame_id`` was processed: :meth:`wait` no longer waits for it."""
+        if self._pending:
+            with self._lock:
+                self._pending.discard(frame_id)
+                if not self._pending:
+                    self._event.set()
 
     def foreign(self, frame_id: int) -> None:
         """A frame under one of our own identifiers arrived: another sender (masquerade)."""
@@ -182,16 +191,13 @@ class Inbox:
                         f"and says {signal} = {int(values[signal])}",
                     )
                 self._invalid(buf)
+                self._heard(spec.frame_id)  # it came, and failed: nothing better will come this cycle
                 return False
         buf.values, buf.stamp, buf.raw = values, stamp, data
         buf.seq += 1
         if values.get("NMTState", -1) == 0:  # CiA 301 boot-up message: the node (re)started
             buf.bootups += 1
-        if self._pending:
-            with self._lock:
-                self._pending.discard(spec.frame_id)
-                if not self._pending:
-                    self._event.set()
+        self._heard(spec.frame_id)
         handler = self.handlers.get(spec.name)
         if handler is not None:
             try:
@@ -207,6 +213,7 @@ class Inbox:
         if spec.name in self.fail_safe:
             self._unsafe(buf, f"{spec.name} (0x{spec.frame_id:03X}) cannot be read ({len(data)} bytes)")
         self._invalid(buf)
+        self._heard(spec.frame_id)
 
     def _invalid(self, buf: Latest) -> None:
         buf.invalid += 1
@@ -270,13 +277,24 @@ class Inbox:
         """Arm :meth:`wait` for one frame of each of ``names`` (call before sending the SYNC)."""
         with self._lock:
             self._pending = {self.codec.specs[n].frame_id for n in names}
+            self._withdrawn = set()
             self._event.clear()
+
+    def withdraw(self, names: Iterable[str]) -> None:
+        """Stop waiting for ``names`` (their sender said they are not coming this cycle); they stay missing."""
+        with self._lock:
+            ids = {self.codec.specs[n].frame_id for n in names} & self._pending
+            self._withdrawn |= ids
+            self._pending -= ids
+            if not self._pending:
+                self._event.set()
 
     def wait(self, timeout_s: float) -> set[str]:
         """Wait until every expected frame has arrived or ``timeout_s`` passed; the names still missing."""
         self._event.wait(timeout_s)
         with self._lock:
-            missing, self._pending = self._pending, set()
+            missing, self._pending = self._pending | self._withdrawn, set()
+            self._withdrawn = set()
         return {self.codec.by_id[i].name for i in missing}
 
     def clear(self) -> None:

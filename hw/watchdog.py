@@ -27,15 +27,15 @@ fault               condition                                                   
 ``masquerade``      a frame under one of the controller's own identifiers from     yes
                     another sender, or a second sender of a received stream
                     (:mod:`hw.inbox`: more frames than SYNCs, an E2E counter
-                    repeated with other content); carried by ``bus_error``
+                    repeated with other content)
 ``estop_silent``    the supervised e-stop node's heartbeat is missing or not       yes
                     'operational', or an e-stop frame failed its check while
-                    saying pressed (fail safe); carried by ``estop``
+                    saying pressed (fail safe)
 ==================  ===========================================================  ========
 
-``masquerade`` and ``estop_silent`` are reported under their own names (fault
-counts, details) and, because the controller's fault bits are a closed set, also
-as the stop fault that carries them (:data:`CARRIER`).
+``masquerade`` and ``estop_silent`` have their own stop faults and fault bits
+(:data:`walker_qp.controller.STOP_FAULTS`, ``FAULT_BITS`` bits 10 and 11, the DBC's
+``FaultBits``); they used to be carried by ``bus_error`` and ``estop``.
 
 Latched faults stay active until the backend is reset (``can.latch_faults``), so
 one glitch brings the walker to rest and keeps it there until the operator
@@ -50,9 +50,6 @@ from dataclasses import dataclass, field
 from hw.adapter import Codec, Receiver
 from hw.cia import NMT_BOOTUP, NMT_NAMES, NMT_OPERATIONAL, cia402_state
 from walker_qp.config import WalkerConfig
-
-#: Fault names the controller does not know -> the stop fault that carries them (walker_qp.controller.FAULT_BITS).
-CARRIER = {"masquerade": "bus_error", "estop_silent": "estop"}
 
 
 @dataclass
@@ -161,7 +158,6 @@ class Watchdog:
         if stale_now:
             faults.pop("stale", None)  # the controller raises it from age_s (no double count)
         out = list(faults)
-        out += [c for f, c in CARRIER.items() if f in faults and c not in out]
         if invalid > 0:
             out.append("frame_invalid")
             details["frame_invalid"] = f"{invalid} frame(s) failed the E2E check or the DBC layout"

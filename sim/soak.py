@@ -385,6 +385,7 @@ def soak(
         "rss_last_minute_mb": round(stats.rss[-1], 1) if stats.rss else None,
         "rss_growth_mb": round(growth, 1),
         "rss_minutes": len(stats.rss),
+        "rss_per_minute_mb": [round(x, 1) for x in stats.rss],
         "log_path": None if tmp else str(log_path),
         **log.stats(),
         "controller_faults": summary["faults"],

@@ -288,6 +288,12 @@ class SimCanNode:
         self.sdo = SdoServers(self.port, {n.info.node_id: self._objects(n) for n in self.nodes})
         self._tpdo2_every = max(1, c.specs[self.drives[0].tpdo2].sync_divisor or 1)
         self.lock = threading.RLock()
+        # the SYNC handshake of an in-process run (hw.backend waits on it instead of guessing a timeout):
+        # answer_seq counts the SYNCs answered, answered_names is what the last one sent
+        self._answered = threading.Condition(self.lock)
+        self.answer_seq = 0
+        self.answered_names: frozenset[str] = frozenset()
+        self._sent_now: set[str] | None = None
         self._rng = np.random.default_rng(12345 if seed is None else seed + 7919)
         self._frozen: dict[str, bytes] = {}
         self._count: dict[str, int] = {}
@@ -459,6 +465,24 @@ class SimCanNode:
 
     def _on_sync(self, _values: dict[str, float], _stamp: float) -> None:
         with self.lock:
+            self._sent_now = set()
+            try:
+                self._answer_sync()
+            finally:
+                self.answered_names = frozenset(self._sent_now)
+                self._sent_now = None
+                self.answer_seq += 1
+                self._answered.notify_all()
+
+    def answered(self, seq: int, timeout_s: float) -> frozenset[str] | None:
+        """Wait until a SYNC after the ``seq``-th has been answered: the frames that answer sent (None: timeout)."""
+        with self._answered:
+            if self._answered.wait_for(lambda: self.answer_seq > seq, timeout_s):
+                return self.answered_names
+        return None
+
+    def _answer_sync(self) -> None:
+        with self.lock:
             self.syncs += 1
             k = self.syncs
             self._check_master()
@@ -558,7 +582,7 @@ class SimCanNode:
         )
         if corrupt_crc:
             data[self.codec.specs[name].crc_index] ^= 0x5A
-        self.port.send_raw(name, bytes(data))
+        self._tx(name, bytes(data))
 
     # -- frames out, through the fault injection -----------------------------------------------
     def _emit(self, name: str, values: dict[str, Any]) -> None:
@@ -584,14 +608,19 @@ class SimCanNode:
         if f.hold_cycles.get(name, 0) > 0:
             self._held.setdefault(name, []).append(bytes(data))
             return
-        self.port.send_raw(name, bytes(data))
+        self._tx(name, bytes(data))
+
+    def _tx(self, name: str, data: bytes) -> None:
+        """Send a frame as the node (the SYNC handshake notes what each answer contained)."""
+        if self.port.send_raw(name, data) and self._sent_now is not None:
+            self._sent_now.add(name)
 
     def _release_held(self, k: int) -> None:
         for name, frames in self._held.items():
             n = self.faults.hold_cycles.get(name, 0)
             if frames and (n <= 0 or k % n == 0):
                 for data in frames:
-                    self.port.send_raw(name, data)
+                    self._tx(name, data)
                 frames.clear()
 
     # -- free-running world ----------------------------------------------------------------------

@@ -17,7 +17,7 @@ from sim.walker_node import SimCanNode
 from walker_qp.config import WalkerConfig, merge
 from walker_qp.controller import FAULT_BITS, STOP_FAULTS, Controller, make_solver
 
-CFG = merge(WalkerConfig(), {"qp": {"solve_deadline_us": 1e6}, "can": {"rx_timeout_s": 0.01}})
+CFG = merge(WalkerConfig(), {"qp": {"solve_deadline_us": 1e6}, "can": {"rx_timeout_s": 0.5}})
 SCENARIO = scenario_from_dict({"seed": 5, "duration_s": 4.0, "subject": {"name": "S1"},
                                "segment": [{"kind": "straight", "duration_s": 4.0, "speed_mps": 0.4}]}, "walk")
 CODEC = Codec()
@@ -72,8 +72,12 @@ def virtual(channel: str, cfg: WalkerConfig = CFG) -> CanBackend:
 
 
 def test_fault_names_are_controller_fault_bits():
-    for f in ("stale", "drive_silent", "drive_fault", "estop", "bus_error"):
+    for f in ("stale", "drive_silent", "drive_fault", "estop", "bus_error", "masquerade", "estop_silent"):
         assert f in STOP_FAULTS and f in FAULT_BITS
+    # bits 0-9 kept their places when masquerade (10) and estop_silent (11) got their own (issue #12)
+    assert [FAULT_BITS[f].bit_length() - 1 for f in ("force_invalid", "estop", "masquerade", "estop_silent")] == [
+        0, 9, 10, 11]
+    assert len(set(FAULT_BITS.values())) == len(FAULT_BITS)
     assert "frame_invalid" in FAULT_BITS and "frame_invalid" not in STOP_FAULTS
 
 
@@ -89,6 +93,20 @@ def test_occasional_dropped_frames_are_counted_not_a_stop():
     dropped = r.node._count["Drive2_TPDO1"] // 3
     assert dropped - 1 <= r.report["frames_dropped"] <= dropped  # E2E counter gaps (the last drop may have no successor)
     assert r.report["frames_late"] >= AFTER / 3 - 2 and r.report["frames_invalid"] == 0
+
+
+def test_a_frame_one_cycle_late_is_a_counted_fault_not_a_stop():
+    """A frame that misses its cycle's wait: the previous value is used (one cycle old), counted ``frame_late``."""
+    r = Run(virtual("late1"), lambda b: b.node.faults.hold_cycles.update({"FT_TPDO2": 2}))  # every other cycle
+    assert not any(c.stop for c in r.cmds)
+    late = [k for k, m in enumerate(r.meas) if "frame_late" in m.faults]
+    assert all(k >= BEFORE for k in late)  # none before the injection: the wait is on the node's answer
+    assert AFTER / 2 - 2 <= len(late) <= AFTER / 2 + 1  # one cycle in two
+    assert r.ctrl.stats.faults["frame_late"] == len(late)
+    assert len(late) <= r.report["faults_by_kind"]["frame_late"] <= len(late) + 1  # + the measurement after the last step
+    assert all(r.cmds[k].fault_bits & FAULT_BITS["frame_late"] for k in late)  # bit 13 of Controller_Status
+    assert "FT_TPDO2 not arrived within the cycle's wait" in r.report["fault_details"]["frame_late"]
+    assert r.report["frames_late"] >= len(late) and r.report["frames_invalid"] == 0  # (+ the exit ramp's cycles)
 
 
 def test_late_frames_beyond_the_age_limit_are_stale():

@@ -20,7 +20,7 @@ from sim.scenario import scenario_from_dict
 from sim.walker_node import SimCanNode
 from tests.test_hw_faults import AFTER, BEFORE, CFG, Run
 from walker_qp.config import WalkerConfig
-from walker_qp.controller import Controller, make_solver
+from walker_qp.controller import FAULT_BITS, Controller, make_solver
 from walker_qp.errors import HardwareError
 
 CODEC = Codec()
@@ -185,14 +185,17 @@ def virtual(channel: str) -> CanBackend:
 
 def test_a_silent_estop_node_is_a_safe_stop():
     r = Run(virtual("estop_silent"), lambda b: b.node.faults.silent.add("OPERATOR"))
-    r.check_safe_stop("estop", CFG.can.heartbeat_timeout_s + 0.1 + 2 * CFG.dt_s, settled_mps=0.1)
-    assert "estop_silent" in r.report["faults_by_kind"] and "e-stop node 33: no heartbeat" in r.report["fault_details"]["estop_silent"]
+    r.check_safe_stop("estop_silent", CFG.can.heartbeat_timeout_s + 0.1 + 2 * CFG.dt_s, settled_mps=0.1)
+    assert "e-stop node 33: no heartbeat" in r.report["fault_details"]["estop_silent"]
+    assert "estop" not in r.report["faults_by_kind"]  # its own fault and bit 11 (it used to ride on 'estop')
+    assert all(c.fault_bits & FAULT_BITS["estop_silent"] and not c.fault_bits & FAULT_BITS["estop"]
+               for c in r.cmds[r.first_stop() + 1:])
     assert r.report["estop_supervised"]
 
 
 def test_an_estop_pressed_frame_with_a_bad_crc_is_pressed():
     r = Run(virtual("estop_crc"), lambda b: b.node.press(True, corrupt_crc=True))
-    r.check_safe_stop("estop", 2 * CFG.dt_s)
+    r.check_safe_stop("estop_silent", 2 * CFG.dt_s)
     assert "treated as pressed (fail safe)" in r.report["fault_details"]["estop_silent"]
     assert r.report["unsafe_frames"] == 1 and r.report["frames_invalid"] == 1
 
@@ -205,6 +208,7 @@ def test_an_estop_released_frame_with_a_bad_crc_is_only_counted():
 def test_an_estop_pressed_frame_stops_and_the_walk_before_it_is_normal():
     r = Run(virtual("estop_ok"), lambda b: b.node.press(True))
     r.check_safe_stop("estop", 2 * CFG.dt_s)
+    assert "estop_silent" not in r.report["faults_by_kind"]
     assert len(r.cmds) == BEFORE + AFTER and np.isfinite([c.wheel_velocities_mps for c in r.cmds]).all()
 
 

@@ -93,7 +93,8 @@ def check_rest(records: list[dict[str, Any]], k: int) -> None:
 
 def test_drives_booting_late_inside_the_boot_timeout_come_up(tmp_path: Path):
     s, records, node = two_process_run(tmp_path, ["--boot-delay", "0.5"], duration=1.0)
-    assert s["faults_by_kind"] == {} and s["cycles"] == 200 and not any(r.get("stop") for r in records)
+    # a frame late across two processes on a loaded machine is counted (frame_late), not a fault of the start-up
+    assert set(s["faults_by_kind"]) <= {"frame_late"} and s["cycles"] == 200 and not any(r.get("stop") for r in records)
     assert 0.5 <= s["boot_nodes_up_s"] < CFG.can.boot_timeout_s  # the boot-up messages came 0.5 s after our NMT
     assert s["sdo_writes"] == 4 * 26 + 17 + 1  # hw/nodes: every drive, the sensor and the e-stop configured
     assert node["nmt_starts"] == dict.fromkeys(node["nmt_starts"], 1) and len(node["nmt_starts"]) == 6
@@ -121,9 +122,11 @@ def test_masquerading_sender_is_a_fault_that_stops_the_walker(tmp_path: Path, at
     s, records, node = two_process_run(tmp_path, ["--attack", f"{attack}@1.0"], duration=2.0)
     assert node["attack_frames"] > 10
     k = first_stop(records)
-    assert 1.0 <= k * CFG.dt_s <= 1.0 + 4 * CFG.dt_s, (k, s["fault_details"])
-    assert "masquerade" in s["faults_by_kind"] and "bus_error" in s["faults_by_kind"]
+    # the node's "1.0 s of walking" is its own SYNC count, which may lead ours by a cycle (seen: stop at 0.995 s)
+    assert 1.0 - 2 * CFG.dt_s <= k * CFG.dt_s <= 1.0 + 4 * CFG.dt_s, (k, s["fault_details"])
+    assert "masquerade" in s["faults_by_kind"] and "bus_error" not in s["faults_by_kind"]  # its own fault now
     assert detail in s["fault_details"]["masquerade"]
+    assert all("masquerade" in r["faults"] and "bus_error" not in r["faults"] for r in records[k + 1:])  # bit 10
     check_rest(records, k)
     forged = [r for r in records[:k] if abs(r.get("wrench_base", [0.0])[0]) > 55.0]
     assert len(forged) <= 1  # the forged 60 N push drove at most one cycle: its evidence comes with the next frame

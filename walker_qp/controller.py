@@ -44,12 +44,28 @@ FAULT_BITS: dict[str, int] = {
     "deadline": 1 << 7,
     "drive_fault": 1 << 8,
     "estop": 1 << 9,
+    "masquerade": 1 << 10,
+    "estop_silent": 1 << 11,
+    "stop_decel_exceeded": 1 << 12,
+    "frame_late": 1 << 13,
 }
 
 #: Faults that force a controlled stop (the rest degrade one cycle only).
 #: ``stop_requested``: a signal or the operator asked the run to end (walker_qp.loop.run_loop).
+#: ``masquerade`` (a second sender on the bus) and ``estop_silent`` (the e-stop cannot be heard) come
+#: from the CAN watchdogs (hw/watchdog.py); ``stop_decel_exceeded`` marks a stop cycle, it starts none.
 STOP_FAULTS = frozenset(
-    {"stale", "bus_error", "drive_silent", "encoder_invalid", "drive_fault", "estop", "stop_requested"}
+    {
+        "stale",
+        "bus_error",
+        "drive_silent",
+        "encoder_invalid",
+        "drive_fault",
+        "estop",
+        "stop_requested",
+        "masquerade",
+        "estop_silent",
+    }
 )
 
 
