@@ -369,6 +369,15 @@ def _session_segments(rng: np.random.Generator, kind: str, v: float) -> list[Seg
     return segs
 
 
+def planned_walking_s(sc: Scenario) -> float:
+    """Walking the session's path asks for [s]: every segment but standing pauses.
+
+    The patient walks less when a false trigger holds the walker (they stand and
+    give way), so a run's measured ``walking_time_s`` is at most this.
+    """
+    return sum(seg.duration_s for seg in sc.segments if seg.kind != "stop")
+
+
 def generate_population(n_falls: int, seed: int, nofall_min: float = 60.0) -> tuple[list[Scenario], list[Scenario]]:
     """``n_falls`` fall trials and no-fall sessions totalling at least ``nofall_min`` minutes of walking.
 
@@ -447,6 +456,6 @@ def generate_population(n_falls: int, seed: int, nofall_min: float = 60.0) -> tu
                 tags=tags,
             )
         )
-        total += sum(x.duration_s for x in segs if x.kind != "stop")  # walking, not standing
+        total += planned_walking_s(sessions[-1])
         j += 1
     return falls, sessions

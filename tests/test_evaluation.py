@@ -254,6 +254,9 @@ def test_population_report_keys_resume_and_failed_files(tmp_path):
         assert lo <= rep[k] <= hi, k
     assert rep["fall_trials"] == 2 and rep["trials"] == 2 + rep["nofall_trials"]
     assert rep["nofall_walking_min"] > 0.3
+    # the sessions ask for the minutes; a held patient stands, so what was walked is at most that
+    assert rep["nofall_planned_walking_min"] >= 0.3
+    assert rep["nofall_walking_min"] <= rep["nofall_planned_walking_min"] + 0.01
     for f in rep["failed_trials"]:
         assert load_scenario(f).controller == {"trigger": {"kind": "sgc"}}
     lines = rows.read_text().splitlines()

@@ -34,7 +34,7 @@ import numpy as np
 from sim.evaluation.oracle import ideal_walker_trial
 from sim.evaluation.runner import ONSET, run_population_trial
 from sim.scenario import Scenario, write_scenario
-from sim.subjects import generate_population
+from sim.subjects import generate_population, planned_walking_s
 from walker_qp.metrics import poisson_rate_interval, wilson_interval
 
 TRIGGERS = ("xcom", "sgc", "safety_zone", "none")
@@ -295,11 +295,10 @@ def evaluate_population(
 
 def _untriggered(sc: Scenario) -> dict[str, Any]:
     """A no-fall session with the tunnel off: it cannot trigger; its walking time, from the path."""
-    walk = sum(s.duration_s for s in sc.segments if s.kind != "stop")
     return {
         "scenario": sc.name,
         "false_triggers": 0,
-        "walking_time_s": walk,
+        "walking_time_s": planned_walking_s(sc),
         "peak_support_force_n": 0.0,
         "max_wheel_speed_mps": 0.0,
         "peak_hand_force_n": 0.0,
@@ -320,6 +319,9 @@ def reports(res: PopulationResult) -> list[dict[str, Any]]:
     out = []
     for trg, (fr, nr) in res.rows.items():
         rep = summarize_trigger(trg, fr, nr, res.oracle, onset)
+        # the exposure the sessions ask for; a held patient stands, so the measured one is smaller
+        ran = {r["scenario"] for r in nr}
+        rep["nofall_planned_walking_min"] = sum(planned_walking_s(sc) for sc in res.sessions if sc.name in ran) / 60.0
         rep["population"] = {
             "fall_trials": len(res.falls),
             "nofall_sessions": len(res.sessions),
