@@ -298,6 +298,7 @@ class SimCanNode:
         self._frozen: dict[str, bytes] = {}
         self._count: dict[str, int] = {}
         self._held: dict[str, list[bytes]] = {}
+        self._held_since: dict[str, int] = {}  # the SYNC of each held stream's first held frame
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.syncs = 0
@@ -607,6 +608,7 @@ class SimCanNode:
                 return
         if f.hold_cycles.get(name, 0) > 0:
             self._held.setdefault(name, []).append(bytes(data))
+            self._held_since.setdefault(name, self.syncs)
             return
         self._tx(name, bytes(data))
 
@@ -616,12 +618,15 @@ class SimCanNode:
             self._sent_now.add(name)
 
     def _release_held(self, k: int) -> None:
+        """Release each held stream in a burst of ``n`` frames, counted from its first held frame (so the
+        phase of the bursts does not depend on how many SYNCs the start-up took)."""
         for name, frames in self._held.items():
             n = self.faults.hold_cycles.get(name, 0)
-            if frames and (n <= 0 or k % n == 0):
+            if frames and (n <= 0 or k - self._held_since.get(name, k) >= n - 1):
                 for data in frames:
                     self._tx(name, data)
                 frames.clear()
+                self._held_since.pop(name, None)
 
     # -- free-running world ----------------------------------------------------------------------
     def _run_free(self) -> None:
