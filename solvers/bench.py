@@ -71,13 +71,14 @@ class Spec:
     tuned: bool = True
 
 
-def _tight_settings() -> dict[str, Any]:
-    """qpsolvers solvers that have a ``tight=True`` setting (see :mod:`solvers.qpsolvers_backend`)."""
+def _qpsolvers_settings() -> tuple[dict[str, Any], dict[str, Any]]:
+    """qpsolvers solvers' set-once :data:`~solvers.qpsolvers_backend.SETTINGS` and ``tight=True``
+    settings (see :mod:`solvers.qpsolvers_backend`)."""
     try:
-        from solvers.qpsolvers_backend import TIGHT
+        from solvers.qpsolvers_backend import SETTINGS, TIGHT
     except ImportError:  # pragma: no cover - qpsolvers not installed
-        return {}
-    return TIGHT
+        return {}, {}
+    return SETTINGS, TIGHT
 
 
 def default_specs() -> list[Spec]:
@@ -99,10 +100,16 @@ def default_specs() -> list[Spec]:
         )
     if "cvxpy" in have:
         specs.append(Spec("cvxpy re-solve (CLARABEL tight)", "cvxpy"))
+    settings, tight = _qpsolvers_settings()
     for name in sorted(have):
         if name.startswith("qpsolvers:"):
-            has_tight = name.split(":", 1)[1] in _tight_settings()
-            specs.append(Spec(f"{name} (defaults)" if has_tight else name, name, tuned=not has_tight))
+            solver = name.split(":", 1)[1]
+            has_tight = solver in tight
+            if solver in settings:  # the solver at its own defaults, then with the settings it needs
+                specs.append(Spec(f"{name} (defaults)", name, {"own_defaults": True}, tuned=False))
+                specs.append(Spec(f"{name} (set-once settings)", name))
+            else:
+                specs.append(Spec(f"{name} (defaults)" if has_tight else name, name, tuned=not has_tight))
             if has_tight:
                 specs.append(Spec(f"{name} (tight)", name, {"tight": True}))
             if name == "qpsolvers:proxqp":

@@ -4,7 +4,10 @@
 on this machine, the registry entry ``"qpsolvers:<name>"``.  Each solve
 converts the problem to qpsolvers' form (``G x <= h``, ``A x = b``; free rows
 dropped) and calls :func:`qpsolvers.solve_problem`; the previous answer is
-passed as ``initvals`` (warm start) unless ``warm_start=False``.
+passed as ``initvals`` (warm start) unless ``warm_start=False``.  A solver
+that needs settings to solve our QP at all gets them from :data:`SETTINGS`
+(set once, documented there and in docs/qp-and-solvers.md; ``own_defaults=True``
+leaves them out, to show the solver at its own defaults).
 """
 
 from __future__ import annotations
@@ -44,6 +47,35 @@ PIP_NAMES: dict[str, str] = {
     "sip": "sip-python",
 }
 
+#: Settings a solver always gets here (unless ``own_defaults=True``): what it needs to solve our QP.
+#:
+#: HiGHS (its QP solver, QUASS): the phase-1 LP's starting point is rounded to zero wherever a
+#: column value or row activity is at most 1e-4 in absolute value (``zero_activity_tolerance`` in
+#: HiGHS's ``qpsolver/feasibility_highs.hpp``, hard-coded, no option).  An equality row with a
+#: right-hand side below that - the tunnel rows of a walker nearly at rest, ~3e-5 m/s - then starts
+#: and ends infeasible by its whole right-hand side, and HiGHS reports "QP solver claims optimality,
+#: but with primal infeasibilities" (solve error) whenever that exceeds the primal feasibility
+#: tolerance: 20 of the 1080 recorded fall-trial cycles.  Hence
+#:
+#: * ``user_bound_scale = user_objective_scale = 20``: HiGHS solves for ``2**20 x`` (bounds and row
+#:   bounds times 2**20; the objective scaling keeps the Hessian as it is - bound scaling alone
+#:   divides it by 2**20, and 2**10 of that alone put 1641 near-limit cycles > 1e-6 off) and
+#:   unscales the answer, so the rounding threshold is 1e-4 / 2**20 = 9.5e-11 m/s in our units;
+#: * ``primal_feasibility_tolerance = 1e-4`` (in the scaled model, 9.5e-11 m/s in ours), so a
+#:   right-hand side rounded away is accepted, not reported as a solve error, and costs at most
+#:   9.5e-11 on the answer (a sweep of the right-hand side over 1e-5..1e-20 m/s: every solve found,
+#:   within 3e-11 of DAQP; with the scaling but the default 1e-7 tolerance, 3e-11..3e-13 m/s fail);
+#: * ``qp_regularization_value = 0``: HiGHS adds 1e-7 I to the Hessian by default, which moved the
+#:   near-limit answers by up to 9e-7 (our P is positive definite: it needs no regularisation).
+SETTINGS: dict[str, dict[str, Any]] = {
+    "highs": {
+        "user_bound_scale": 20,
+        "user_objective_scale": 20,
+        "primal_feasibility_tolerance": 1e-4,
+        "qp_regularization_value": 0.0,
+    },
+}
+
 #: Settings that make a solver as exact as it goes, for ``tight=True``.
 TIGHT: dict[str, dict[str, Any]] = {
     # 1e-10 left 6 of 2800 recorded near-limit cycles 1e-5 off; 1e-12 and a KKT-ratio bound: none
@@ -52,7 +84,8 @@ TIGHT: dict[str, dict[str, Any]] = {
     "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 100000},
     "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
     "proxqp": {"eps_abs": 1e-10},
-    "highs": {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
+    # not the primal tolerance: in HiGHS's scaled model it is what SETTINGS sets (see there)
+    "highs": {"dual_feasibility_tolerance": 1e-10},
     "daqp": {"primal_tol": 1e-10},
 }
 
@@ -64,7 +97,7 @@ TIGHT: dict[str, dict[str, Any]] = {
 DEFAULT_TOLERANCE: dict[str, float] = {
     "clarabel": 1e-5,
     "daqp": 1e-7,
-    "highs": 1e-5,
+    "highs": 1e-7,  # with SETTINGS; at its own defaults 9e-7 off, and no point on ~2 % of falls
     "osqp": 1e-2,
     "piqp": 1e-1,
     "proxqp": 1e-2,
@@ -74,13 +107,16 @@ DEFAULT_TOLERANCE: dict[str, float] = {
 TIGHT_TOLERANCE: dict[str, float] = {
     "clarabel": 1e-6,
     "daqp": 1e-7,
-    "highs": 1e-5,
+    "highs": 1e-7,
     "osqp": 1e-6,
     "piqp": 1e-1,
     "proxqp": 1e-4,
     "quadprog": 1e-7,
     "scs": 1e-6,
 }
+
+#: What a solver of :data:`SETTINGS` promises without them (``own_defaults=True``).
+OWN_DEFAULTS_TOLERANCE: dict[str, float] = {"highs": 1e-5}
 
 #: Solvers that take no ``initvals`` (qpsolvers warns on every call if given one).
 NO_INITVALS = frozenset({"highs"})
@@ -116,7 +152,10 @@ class QpsolversBackend(Backend):
     warm_start
         Pass the previous cycle's answer as ``initvals`` (default True).
     tight
-        Apply :data:`TIGHT` settings for this solver (default False: its own defaults).
+        Apply :data:`TIGHT` settings for this solver (default False).
+    own_defaults
+        Leave out the :data:`SETTINGS` this solver needs for our QP (default False): the
+        solver at its own default settings, for comparison.
     **settings
         Forwarded to the solver through :func:`qpsolvers.solve_problem`.
     """
@@ -126,7 +165,12 @@ class QpsolversBackend(Backend):
     default_solver: str | None = None
 
     def __init__(
-        self, solver: str | None = None, warm_start: bool = True, tight: bool = False, **settings: Any
+        self,
+        solver: str | None = None,
+        warm_start: bool = True,
+        tight: bool = False,
+        own_defaults: bool = False,
+        **settings: Any,
     ) -> None:
         solver = solver or self.default_solver or next((n for n in PREFERRED if n in qpsolvers.available_solvers), None)
         if solver is None:
@@ -136,15 +180,19 @@ class QpsolversBackend(Backend):
             )
         if solver not in qpsolvers.available_solvers:
             raise SolverNotAvailableError(missing_message(solver))
-        opts: dict[str, Any] = dict(TIGHT.get(solver, {})) if tight else {}
+        opts: dict[str, Any] = {} if own_defaults else dict(SETTINGS.get(solver, {}))
+        if tight:
+            opts.update(TIGHT.get(solver, {}))
         opts.update(settings)
-        super().__init__(solver=solver, warm_start=warm_start, tight=tight, **settings)
+        super().__init__(solver=solver, warm_start=warm_start, tight=tight, own_defaults=own_defaults, **opts)
         self.solver = solver
         self.settings = opts
         self.warm_start = bool(warm_start) and solver not in NO_INITVALS
         self.sparse = solver in qpsolvers.sparse_solvers and solver not in qpsolvers.dense_solvers
         self.exact = solver in EXACT
         self.tolerance = (TIGHT_TOLERANCE if tight else DEFAULT_TOLERANCE).get(solver, 1.0)
+        if own_defaults and solver in SETTINGS:
+            self.tolerance = max(self.tolerance, OWN_DEFAULTS_TOLERANCE.get(solver, 1.0))
         self.name = f"qpsolvers:{solver}"
         self.reset()
 

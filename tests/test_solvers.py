@@ -433,12 +433,14 @@ def recorded() -> Any:
     ("cvxpy", {}, 12),
     ("qpsolvers:quadprog", {}, 1),
     ("qpsolvers:clarabel", {"tight": True}, 3),
+    ("qpsolvers:highs", {}, 2),
 ])
 @pytest.mark.parametrize("part", ["near_limit", "falls"])
 def test_named_solvers_agree_on_recorded_cycles(recorded: Any, name: str, options: dict[str, Any], stride: int,
                                                 part: str) -> None:
-    """OSQP (warm-started, default settings) and cvxpy (CLARABEL) within 1e-6 of the certified
-    optimum on >= 99.9 % of the recorded near-limit and fall-trial cycles, in order."""
+    """OSQP (warm-started, default settings), cvxpy (CLARABEL), quadprog, CLARABEL and HiGHS (with
+    its set-once settings) within 1e-6 of the certified optimum on >= 99.9 % of the recorded
+    near-limit and fall-trial cycles, in order."""
     from solvers import bench
 
     if name not in solvers.available():
@@ -448,3 +450,29 @@ def test_named_solvers_agree_on_recorded_cycles(recorded: Any, name: str, option
     row = bench.replay(cs, bench.Spec(name, name, options), deadline_us=1e9)
     assert row["agree_fraction"] >= bench.TARGET_AGREE, row
     assert row["failed"] == 0 and row["rejected_by_reason"]["hard row"] == 0, row
+
+
+def test_highs_solves_equality_rows_with_tiny_right_hand_sides(recorded: Any) -> None:
+    """HiGHS rounds its phase-1 starting point to zero below 1e-4 (hard-coded); with the set-once
+    settings (qpsolvers_backend.SETTINGS) a tunnel row whose right-hand side is anywhere from 3e-5 down
+    to 3e-20 m/s - a walker coming to rest - is still solved, and to DAQP's answer."""
+    from solvers import bench
+
+    if "qpsolvers:highs" not in solvers.available():
+        pytest.skip("highspy not installed")
+    cs = bench.select(recorded, "falls")
+    k = int(np.flatnonzero(cs.tunnel_on)[0])
+    base = cs.problems[k]
+    eq = np.flatnonzero(base.equalities())
+    assert eq.size == 2  # the two tunnel rows
+    highs, daqp = solvers.get_backend("qpsolvers:highs"), solvers.get_backend("daqp", primal_tol=1e-12)
+    worst = 0.0
+    with silenced_c_stdout():
+        for e in range(16):
+            p = base.copy()
+            p.l[eq[0]] = p.u[eq[0]] = 2.7e-5 * 10.0**-e
+            p.l[eq[1]] = p.u[eq[1]] = -2.5e-2 * 10.0 ** -(e // 2)
+            ref, sol = daqp.solve(p), highs.solve(p)
+            assert ref.found and sol.found, (e, sol.status)
+            worst = max(worst, float(np.max(np.abs(sol.x[:3] - ref.x[:3]))))
+    assert worst <= 1e-9, worst
