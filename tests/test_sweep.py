@@ -108,9 +108,32 @@ def test_spec_errors_name_the_key_before_anything_runs(tmp_path: Path):
         sw.spec_from_dict({**base, "scenarios": {"shipped": ["fall_S1"], "duration_s": 5.0}})
     # a value the config rejects: caught when planning, before any trial or output folder
     spec = sw.spec_from_dict({**base, "grid": {"qp.slack_weight_rho": [1.0, -1.0]}})
-    with pytest.raises(sw.SweepSpecError, match=r"ρ=-1.*slack_weight_rho"):
+    with pytest.raises(sw.SweepSpecError, match=r"ρ_N=-1.*slack_weight_rho"):
         sw.run_sweep(spec, progress=False)
     assert not (tmp_path / "o").exists()
+
+
+def test_rows_carry_the_dimensionless_rho_and_an_old_key_spec_is_logged(tmp_path: Path,
+                                                                        caplog: pytest.LogCaptureFixture):
+    """qp.tunnel_weight (rho) is a key column of every row, labelled ρ; a spec naming the deprecated
+    qp.slack_weight_rho [1/N^2] still plans (labelled ρ_N, each trial converts it) and says so once."""
+    import logging
+
+    assert "qp.tunnel_weight" in sw.KEY_PARAMS and sw.short_name("qp.tunnel_weight") == "ρ"
+    assert sw.short_name("qp.slack_weight_rho") == "ρ_N"
+    base = {"sweep": {"output": str(tmp_path / "o")}, "scenarios": {"shipped": ["fall_S1"]}}
+    with caplog.at_level(logging.WARNING, logger="walker_qp"):
+        new = sw.spec_from_dict({**base, "grid": {"qp.tunnel_weight": [1.0, 100.0]}})
+    assert not caplog.records
+    plan = sw.plan_sweep(new)
+    assert [t.effective["qp.tunnel_weight"] for t in plan.tasks] == [1.0, 100.0]
+    assert [t.param_set.label for t in plan.tasks] == ["ρ=1", "ρ=100"]
+    with caplog.at_level(logging.WARNING, logger="walker_qp"):
+        old = sw.spec_from_dict({**base, "grid": {"qp": {"slack_weight_rho": [1e-6]}}})
+    msgs = [r.getMessage() for r in caplog.records]
+    assert len(msgs) == 1 and "qp.slack_weight_rho" in msgs[0] and "qp.tunnel_weight" in msgs[0], msgs
+    task = sw.plan_sweep(old).tasks[0]
+    assert task.effective["qp.slack_weight_rho"] == 1e-6 and task.param_set.label == "ρ_N=1e-06"
 
 
 def test_cli_dry_run_and_bad_spec(tmp_path: Path):
@@ -224,7 +247,7 @@ def test_failed_trials_are_recorded_and_the_sweep_goes_on(tmp_path: Path, fake_t
     assert t.loc[t["status"] == "ok", "critical_distance_m"].notna().any()
     assert "Failed trials (6" in res.report
     sets = res.param_sets.set_index("param_set")
-    assert not sets.loc["ρ=13, trigger=sgc", "feasible"] and "3 failed" in sets.loc["ρ=13, trigger=sgc", "violations"]
+    assert not sets.loc["ρ_N=13, trigger=sgc", "feasible"] and "3 failed" in sets.loc["ρ_N=13, trigger=sgc", "violations"]
     # a re-run does not repeat failed trials ...
     again = sw.run_sweep(spec, executor="serial", progress=False, figures=False)
     assert again.n_run == 0
@@ -328,6 +351,7 @@ def test_ci_sweep_writes_tables_report_and_figures(ci_sweep: dict[str, Any]):
     assert t.groupby("param_set_id").size().eq(5).all()
     assert set(t["trigger.kind"]) == {"sgc", "safety_zone", "none"}
     assert sorted(t["qp.slack_weight_rho"].unique()) == [1e-6, 1e-3, 1.0]
+    assert (t["qp.tunnel_weight"] == WalkerConfig().qp.tunnel_weight).all()  # the configured rho, shown
     ok = t[t["status"] == "ok"]
     assert len(ok) >= 30  # sgc and safety zone run; 'none' is recorded, failed or not
     assert (ok["control.rate_hz"] == 100.0).all() and np.allclose(ok["sim_duration_s"], 5.0)

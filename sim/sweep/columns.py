@@ -7,12 +7,16 @@ the figures agree on one list.
 from __future__ import annotations
 
 #: Bump when the row layout or the trial identity changes (old trial files are then not reused).
-SCHEMA_VERSION = 1
+#: 2: rows carry ``qp.tunnel_weight`` (issue 14).
+SCHEMA_VERSION = 2
 
-#: Parameters every row carries (their effective value), swept or not: the issue's rho, W, K, b, delta,
-#: EMA time constant, polygon size and trigger, and the control rate.
+#: Parameters every row carries (their effective value), swept or not: the dimensionless tunnel weight
+#: rho, the deprecated newton weight rho_N (0 = unset; when > 0 it replaces rho, converted exactly:
+#: docs/qp-and-solvers.md), W, K, b, delta, EMA time constant, polygon size and trigger, and the
+#: control rate.
 KEY_PARAMS: tuple[str, ...] = (
     "trigger.kind",
+    "qp.tunnel_weight",
     "qp.slack_weight_rho",
     "qp.weight_xy",
     "tunnel.stiffness_n_m",
@@ -25,7 +29,8 @@ KEY_PARAMS: tuple[str, ...] = (
 
 #: Short names for labels and figures.
 ALIASES: dict[str, str] = {
-    "qp.slack_weight_rho": "ρ",
+    "qp.tunnel_weight": "ρ",
+    "qp.slack_weight_rho": "ρ_N",
     "qp.weight_xy": "W",
     "tunnel.stiffness_n_m": "K",
     "tunnel.damping_ns_m": "b",
@@ -71,6 +76,10 @@ IDENTITY_COLUMNS: tuple[str, ...] = (
     "seed",
     "walking_time_s",
 )
+
+#: Deprecated parameters a spec may still name -> the key to name instead.  Such a spec runs (each
+#: trial's QP builder converts the value exactly and logs it); the spec parser says so once.
+DEPRECATED_PARAMS: dict[str, str] = {"qp.slack_weight_rho": "qp.tunnel_weight"}
 
 SAMPLE_METHODS = ("lhs", "random")
 DEFAULT_OBJECTIVES = ("critical_distance_m", "peak_support_force_n", "response_time_s")
@@ -128,5 +137,5 @@ def fmt_value(v: object) -> str:
 
 
 def short_name(key: str) -> str:
-    """The short symbol of a dotted parameter name (``qp.slack_weight_rho`` -> ``ρ``)."""
+    """The short symbol of a dotted parameter name (``qp.tunnel_weight`` -> ``ρ``)."""
     return ALIASES.get(key, key.rsplit(".", 1)[-1])

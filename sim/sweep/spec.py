@@ -20,9 +20,10 @@ from typing import Any
 
 from sim.scenario import Scenario, load_scenario, shipped_scenarios
 from sim.subjects import SCENARIO_KINDS, generate_scenarios
-from sim.sweep.columns import DEFAULT_OBJECTIVES, OBJECTIVES, SAMPLE_METHODS
+from sim.sweep.columns import DEFAULT_OBJECTIVES, DEPRECATED_PARAMS, OBJECTIVES, SAMPLE_METHODS
 from walker_qp.config import TriggerConfig, WalkerConfig, load_config, read_toml
 from walker_qp.errors import ConfigError, WalkerError
+from walker_qp.log import logger
 
 #: Most generated subjects/scenarios one spec may ask for (``[scenarios.generated].n``).
 MAX_GENERATED = 10_000
@@ -116,7 +117,7 @@ def _deep_merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
 
 
 def config_field(path: str) -> dataclasses.Field:
-    """The :class:`WalkerConfig` field at a dotted path (``"qp.slack_weight_rho"``)."""
+    """The :class:`WalkerConfig` field at a dotted path (``"qp.tunnel_weight"``)."""
     obj: Any = WalkerConfig()
     parts = path.split(".")
     for i, p in enumerate(parts):
@@ -263,6 +264,21 @@ def _parse_sample(data: dict[str, Any]) -> SampleSpec:
     return SampleSpec(method, n, params)
 
 
+def _say_deprecated(grid: dict[str, Any], sample: Any, base: dict[str, Any]) -> None:
+    """Log once per spec each deprecated parameter it names (:data:`DEPRECATED_PARAMS`): it still runs,
+    converted exactly by each trial (``qp.slack_weight_rho``: docs/qp-and-solvers.md), never silently."""
+    named = {*grid, *(sample.params if sample is not None else ()), *_flatten(base)}
+    for old, new in DEPRECATED_PARAMS.items():
+        if old in named:
+            logger.warning(
+                "sweep spec names %s (deprecated): each trial converts it exactly and it replaces %s "
+                "(see docs/qp-and-solvers.md); name %s in new specs",
+                old,
+                new,
+                new,
+            )
+
+
 def spec_from_dict(data: dict[str, Any], base_dir: Path | str = ".", name: str = "sweep") -> SweepSpec:
     """Validate a parsed spec (errors name the table and key)."""
     base_dir = Path(base_dir)
@@ -316,6 +332,7 @@ def spec_from_dict(data: dict[str, Any], base_dir: Path | str = ".", name: str =
         raise SweepSpecError(
             f"parameters both gridded and sampled: {', '.join(sorted(set(sample.params) & set(grid)))}"
         )
+    _say_deprecated(grid, sample, base)
     rep = _check_keys("[report]", data.get("report", {}), ("objectives",))
     objectives = tuple(rep.get("objectives", DEFAULT_OBJECTIVES))
     bad = [o for o in objectives if o not in OBJECTIVES]
