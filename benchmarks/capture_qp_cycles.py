@@ -4,10 +4,11 @@
 default controller (DAQP, deadline lifted as in every offline trial):
 
 * the shipped ``near_limit`` trial (a hard row active in most cycles), every cycle;
-* fall trials of a validation population nobody tuned on (generated subjects,
-  seed 14, falls to the right, to the left and forward), each from just before
-  the tunnel switches on until the end of the trial (decimated when longer than
-  :data:`FALL_WINDOW` cycles would make the file too big);
+* fall trials of the validation population nobody tuned on (``sim.subjects.VALIDATION_SEEDS``,
+  9001-9003, the population ``python -m sim.evaluate --population`` reports): per seed the first
+  :data:`FALLS_PER_SEED` fall trials whose tunnel switches on, each :data:`FALL_WINDOW` cycles
+  from 20 cycles before the tunnel is on at the fall (its first switch-on, or the onset when the
+  tunnel was already on), which keeps the file under 2 MB;
 
 and writes ``solvers/data/near_limit_cycles.npz``: per cycle the QP exactly as
 the builder wrote it (``P, q, A, l, u, hard_rows``, scaled form), its exact
@@ -40,7 +41,7 @@ import numpy as np
 
 from sim.backend import InMemoryBackend
 from sim.scenario import Scenario, shipped
-from sim.subjects import generate_scenarios
+from sim.subjects import VALIDATION_SEEDS, generate_population
 from sim.trials import trial_config
 from walker_qp.analysis.reference_qp import ReferenceQP
 from walker_qp.controller import Controller
@@ -48,10 +49,11 @@ from walker_qp.loop import run_loop
 from walker_qp.safety_filter import QPBuilder, TunnelInputs
 
 OUT = Path(__file__).resolve().parent.parent / "solvers" / "data" / "near_limit_cycles.npz"
-#: Fall-trial cycles kept per trial, from 20 cycles before the tunnel switches on.
-FALL_WINDOW = 360
-#: Validation population: generated subjects, a seed no tuning used.
-VALIDATION_SEED, VALIDATION_N = 14, 6
+#: Fall-trial cycles kept per trial, from 20 cycles before the tunnel is on at the fall.
+FALL_WINDOW = 200
+#: Fall trials kept per validation seed (the first ones, in the population's order, whose tunnel
+#: switches on), and how many of the population's trials are looked at for them.
+FALLS_PER_SEED, FALLS_SCANNED = 2, 12
 
 
 def record(sc: Scenario) -> tuple[Any, list[dict[str, Any]]]:
@@ -88,12 +90,14 @@ def res_problem(sf: Any) -> Any:
     return sf.last_problem.copy()
 
 
-def window(rows: list[dict[str, Any]], limit: int) -> list[dict[str, Any]]:
-    """The cycles from 20 before the tunnel first switches on, at most ``limit`` of them."""
+def window(rows: list[dict[str, Any]], limit: int, onset_cycle: int = 0) -> list[dict[str, Any]]:
+    """``limit`` cycles from 20 before the tunnel is on at the fall: its first switch-on at or after
+    ``onset_cycle`` (or ``onset_cycle`` itself when the tunnel is on then); empty if never on."""
     on = [k for k, r in enumerate(rows) if r["tunnel"] is not None and r["tunnel"].ramp > 0.0]
     if not on:
         return []
-    start = max(0, on[0] - 20)
+    first = next((k for k in on if k >= onset_cycle), on[0])
+    start = max(0, first - 20)
     return rows[start : start + limit]
 
 
@@ -148,14 +152,24 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument("--fall-window", type=int, default=FALL_WINDOW)
+    p.add_argument("--falls-per-seed", type=int, default=FALLS_PER_SEED)
     args = p.parse_args(argv)
     trials: list[tuple[str, Any, list[dict[str, Any]]]] = []
     t0 = time.perf_counter()
     cfg, rows = record(shipped("near_limit"))
     trials.append(("near_limit", cfg, rows))
-    for sc in generate_scenarios(VALIDATION_N, VALIDATION_SEED, ("fall",), ("right", "left", "forward")):
-        cfg, rows = record(sc)
-        trials.append((f"{sc.name} (validation seed {VALIDATION_SEED})", cfg, window(rows, args.fall_window)))
+    for seed in VALIDATION_SEEDS:
+        falls, _ = generate_population(FALLS_SCANNED, seed, nofall_min=0.0)
+        kept = 0
+        for sc in falls:
+            if kept == args.falls_per_seed:
+                break
+            cfg, rows = record(sc)
+            assert sc.fall is not None
+            win = window(rows, args.fall_window, round(sc.fall.onset_s / cfg.dt_s))
+            if win:  # a fall the trigger never caught switches no tunnel on: no tunnel cycles
+                trials.append((f"{sc.name} (validation seed {seed})", cfg, win))
+                kept += 1
     print(f"recorded {sum(len(r) for *_, r in trials)} cycles in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
 
     cols: dict[str, list[Any]] = {
