@@ -36,7 +36,7 @@ Ray (``--ray``, if installed).  Spec schema (all tables optional but one of
     control.rate_hz = 100
 
     [grid]                        # full factorial; keys are dotted WalkerConfig paths
-    "qp.slack_weight_rho" = [0.1, 1.0, 10.0]
+    "qp.tunnel_weight" = [1.0, 10.0, 100.0]   # rho, dimensionless (the old qp.slack_weight_rho still runs)
 
     [sample]                      # random or Latin-hypercube points, crossed with the grid
     method = "lhs"                # "lhs" | "random"
