@@ -41,7 +41,7 @@ from walker_qp.loop import stop_ramp_cycles
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = load_config()
-SLOW = merge(CFG, {"control": {"decel_mps2": 0.2}})
+SLOW = merge(CFG, {"control": {"decel_mps2": 0.1}})  # the slowest stop a config may ask for
 RNG = random.Random(12)  # the "random moments", reproducible
 
 
@@ -105,12 +105,12 @@ STOPS = [((signal.SIGTERM, signal.SIGINT, signal.SIGHUP), "SIGTERM"), ((signal.S
 
 def test_stop_signals_ramp_to_rest_then_write_the_summary(tmp_path: Path):
     """SIGINT, SIGTERM and SIGHUP: the same stop; signals during the stop are counted, never an abort."""
-    slow = tmp_path / "slow_stop.toml"  # a 2 s ramp from walking speed: time to signal again during it
-    slow.write_text("[control]\ndecel_mps2 = 0.2\n")
+    slow = tmp_path / "slow_stop.toml"  # a ~5 s ramp from walking speed: time to signal again during it
+    slow.write_text(f"[control]\ndecel_mps2 = {SLOW.control.decel_mps2}\n")
     runs = [start(tmp_path / name, "--backend", "memory", "--realtime", "--duration", "60", "--config", str(slow))
             for _, name in STOPS]
     for (sigs, _), (p, log) in zip(STOPS, runs, strict=True):
-        wait_for_cycles(p, log, 60)
+        wait_for_cycles(p, log, 200)  # up to walking speed, so the stop lasts
         time.sleep(RNG.uniform(0.0, 0.5))
         p.send_signal(sigs[0])
         if len(sigs) > 1:  # the others once the stop is under way (Python runs pending handlers by number)

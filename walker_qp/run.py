@@ -270,8 +270,14 @@ class StopRequest:
 
 
 @contextlib.contextmanager
-def stop_signals(req: StopRequest) -> Iterator[StopRequest]:
-    """Route SIGINT, SIGTERM and SIGHUP to ``req`` for the duration (main thread only)."""
+def stop_signals(req: StopRequest, restore: bool = True) -> Iterator[StopRequest]:
+    """Route SIGINT, SIGTERM and SIGHUP to ``req`` for the duration (main thread only).
+
+    ``restore=False`` (the command line) leaves ``req`` installed until the process exits: a
+    signal after the stop, while the summary is written or the interpreter shuts down, is
+    counted like any other, never the default action that would kill the process and lose
+    the summary and the exit code.
+    """
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
         for sig in STOP_SIGNALS:
@@ -279,8 +285,9 @@ def stop_signals(req: StopRequest) -> Iterator[StopRequest]:
     try:
         yield req
     finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
+        if restore:
+            for sig, h in old.items():
+                signal.signal(sig, h)
 
 
 def check_run_args(args: argparse.Namespace) -> None:
@@ -452,15 +459,21 @@ def stdout_to_stderr(active: bool) -> Iterator[None]:
         os.close(saved)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, restore_signals: bool = True) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
     stop = StopRequest()
+    # the handlers cover the summary too: a signal while it is written is counted, not fatal
+    with stop_signals(stop, restore_signals):
+        return _main(args, stop)
+
+
+def _main(args: argparse.Namespace, stop: StopRequest) -> int:
     result: RunResult | None = None
     failure: BaseException | None = None
-    with stop_signals(stop), stdout_to_stderr(args.json):
+    with stdout_to_stderr(args.json):
         try:
             result = run(args, stop)
         except KeyboardInterrupt:  # only before the loop starts (start-up): nothing moved yet
@@ -483,5 +496,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def cli() -> int:
+    """The command line (``python -m walker_qp.run``, ``walker-qp``): the stop handlers stay to the end."""
+    return main(restore_signals=False)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())
