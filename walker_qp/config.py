@@ -143,6 +143,24 @@ class EstimatorConfig:
     torso_measurement_std_m: float = param(
         0.004, "m", "torso reading p + F/K: encoder and F/T noise (section 3.3)", lo=0.0, hi=1.0, lo_open=True
     )
+    encoder_jerk_density: float = param(
+        100.0,
+        "m^2/s^5",
+        "spectral density of the white jerk driving each wheel in the encoder Kalman filter before the odometry "
+        "(continuous-time, so the same model at every rate; issue 11). The platform's stop from 0.5 m/s through "
+        "eq 5.6 peaks at v0 wn^2 ~ 60 m/s^3: with the +-1 cm encoders of section 3.3 the filter's bandwidth is "
+        "(q / (sigma^2 dt))^(1/6) ~ 31 rad/s at 100 Hz and 46 rad/s at 1 kHz, 3-4x the platform's 10.6 rad/s",
+        lo=0.0,
+        hi=1e8,
+        lo_open=True,
+    )
+    encoder_filter: bool = param(
+        True,
+        "-",
+        "filter each wheel's encoder reading (eqs 6.2-6.9, white jerk, R from section 3.3) before the odometry; "
+        "false = the raw readings (their noise, through the caster kinematics, drifts the pose ~ rate x sigma^2/D)",
+        choices=None,
+    )
 
 
 @dataclass(frozen=True)

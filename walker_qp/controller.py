@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 import solvers
 from walker_qp.admittance import Admittance
 from walker_qp.config import WalkerConfig
-from walker_qp.estimation import KalmanBank, Odometry, StateEstimator, torso_noise
+from walker_qp.estimation import EncoderFilter, KalmanBank, Odometry, StateEstimator, torso_noise
 from walker_qp.fall_prevention import FallPrevention, SpeedObserver, TunnelState
 from walker_qp.kinematics import Kinematics
 from walker_qp.log import RateLimitedLog
@@ -169,6 +169,9 @@ class Controller:
             h_rows=[h_torso, h_torso, np.array([1.0, 0.0, 0.0])],
         )
         self.odometry = Odometry(self.kin, np.zeros(2))
+        # the wheel readings are filtered before the odometry (estimation.EncoderFilter: raw noise through
+        # the caster kinematics drifts the pose in proportion to the rate)
+        self.encoders = EncoderFilter(cfg.estimator, cfg.sensor, self.dt_s)
         self._z = np.zeros(3)  # the torso filter's reading, reused every cycle
         self._max_force_n = cfg.sensor.max_force_n
         self._jump_step_m = 5.0 * cfg.limits.wheel_speed_max_mps * self.dt_s  # per cycle since the last valid reading
@@ -189,6 +192,8 @@ class Controller:
         homed = self.cfg.geometry.homed_caster_angle_rad
         a0 = np.full(2, homed) if alphas0_rad is None else np.asarray(alphas0_rad, dtype=float)
         self.odometry.reset(a0, pose0)
+        self.encoders.reset()
+        self._last_raw: list[float] | None = None  # the last valid raw reading (the jump check)
         self.estimator.reset(pose0)
         self.torso.reset(pose0)
         self.trigger.reset()
@@ -223,7 +228,7 @@ class Controller:
         if ok:
             pos = wheels.tolist()
             ok = math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2]) and math.isfinite(pos[3])
-        last = self.odometry.last_positions
+        last = self._last_raw
         if ok and last is not None:
             assert pos is not None
             # the wheels may have moved for every cycle since the last valid reading (an outage
@@ -237,6 +242,8 @@ class Controller:
                 and abs(pos[3] - last[3]) <= jump
             )
         self._encoder_gap = 0 if ok else self._encoder_gap + 1
+        if ok:
+            self._last_raw = pos
         if not ok:
             faults.append("encoder_invalid")
         if not math.isfinite(meas.age_s) or meas.age_s > self.cfg.control.stale_after_s:
@@ -343,7 +350,8 @@ class Controller:
             self.log.warning("faults", "cycle t=%.3f faults: %s", meas.t_s, ",".join(faults))
         marks[1] = time.perf_counter()
         odo = self.odometry
-        pose = odo.update4(*wheels) if wheels is not None else odo.pose
+        wf = self.encoders.update4(*wheels) if wheels is not None else self.encoders.predict()
+        pose = odo.update4(*wf) if wf is not None else odo.pose
         if faults and any(f in STOP_FAULTS for f in faults):
             return self._safe_stop(meas.t_s, faults, t_start)
         marks[2] = time.perf_counter()

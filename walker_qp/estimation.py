@@ -19,11 +19,11 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
+from filterpy.common import Q_continuous_white_noise, Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
-from walker_qp.config import EstimatorConfig
+from walker_qp.config import EstimatorConfig, SensorConfig
 from walker_qp.kinematics import CasterFrame, Kinematics
 
 Array = NDArray[np.float64]
@@ -55,6 +55,18 @@ def torso_noise(cfg: EstimatorConfig, dt_s: float) -> tuple[Array, float]:
     """
     q = Q_discrete_white_noise(dim=3, dt=dt_s, var=cfg.torso_jerk_std**2)
     return q, cfg.torso_measurement_std_m**2
+
+
+def encoder_noise(cfg: EstimatorConfig, sensor: SensorConfig, dt_s: float) -> tuple[Array, float]:
+    """Process and measurement noise of one wheel's encoder filter (:class:`EncoderFilter`).
+
+    Continuous white jerk of spectral density ``estimator.encoder_jerk_density``
+    (``filterpy.common.Q_continuous_white_noise``: the same model at every rate) and the
+    reading's variance from the datasheet, ``(sensor.encoder_accuracy_m / 3)^2`` (section
+    3.3's +-1 cm as a 3-sigma bound, as the simulator draws it).
+    """
+    q = Q_continuous_white_noise(dim=3, dt=dt_s, spectral_density=cfg.encoder_jerk_density)
+    return q, (sensor.encoder_accuracy_m / 3.0) ** 2
 
 
 def make_axis_filter(
@@ -248,6 +260,15 @@ class KalmanBank(_AxisStates):
             self.state[:, 0] = np.asarray(pose0, dtype=float)[: self.axes]
         self.k = 0
 
+    def predict(self) -> Array:
+        """Predict only (eq 6.4), for a cycle without a reading; returns :attr:`state`.
+
+        The gain step is not advanced: the next reading is corrected with the gain
+        the schedule holds for it (exact once the gain has converged)."""
+        np.dot(self.state, self.ft, out=self._xp)
+        self.state[...] = self._xp
+        return self.state
+
     def update(self, z: Array) -> Array:
         """Predict and correct every axis with one reading each; returns :attr:`state`."""
         xp, tmp = self._xp, self._tmp
@@ -263,6 +284,58 @@ class KalmanBank(_AxisStates):
         np.dot(self._innov, gain, out=tmp)  # row a: y_a K_a (the off-diagonal zeros add exactly 0)
         np.add(xp, tmp, out=self.state)  # x <- x + K y
         return self.state
+
+
+class EncoderFilter:
+    """The four wheel encoders through the thesis's Kalman form (eqs 6.2-6.9) before the odometry.
+
+    Each wheel's position is a triple integrator (eq 6.3) read with ``H = [1 0 0]``;
+    the noise model is :func:`encoder_noise` (continuous white jerk, the datasheet's
+    reading variance), gains precomputed as in :class:`KalmanBank`.
+
+    Why (issue 11): the odometry propagates the caster angles from the same wheel
+    increments it turns into platform motion (eq 4.1), so a reading's noise ``n_k``
+    enters both the angle used for the next interval and that interval's increment
+    (``-n_k``).  The product has a nonzero mean, ``~ sigma^2 / D`` per cycle: with the
+    +-1 cm encoders of section 3.3 (``sigma`` = 3.3 mm, ``D`` = 0.18 m) a pose drift of
+    centimetres per second that grows with the control rate (measured: 0.3-0.65 m
+    within a 10 s trial at 1 kHz, 3-7 cm at 100 Hz).  The filtered positions are
+    smooth: the same product then shrinks as ``(omega dt)^2`` per cycle.
+    """
+
+    def __init__(self, cfg: EstimatorConfig, sensor: SensorConfig, dt_s: float) -> None:
+        self.bank = KalmanBank(cfg, dt_s, noise=encoder_noise(cfg, sensor, dt_s), axes=4)
+        self.enabled = cfg.encoder_filter
+        self.started = False
+        self.positions_m = [0.0, 0.0, 0.0, 0.0]
+
+    def reset(self) -> None:
+        self.bank.reset()
+        self.started = False
+
+    def update4(self, w0: float, w1: float, w2: float, w3: float) -> list[float]:
+        """Filtered wheel positions [m] after this reading (the reading itself when disabled)."""
+        if not self.enabled:
+            self.positions_m = [w0, w1, w2, w3]
+            return self.positions_m
+        if not self.started:  # start at the first reading, at rest
+            self.bank.reset(np.array([w0, w1, w2, w3]))
+            self.started = True
+        st = self.bank.update(np.array([w0, w1, w2, w3]))
+        self.positions_m = st[:, 0].tolist()
+        return self.positions_m
+
+    def predict(self) -> list[float] | None:
+        """A cycle without a valid reading: predict (eq 6.4), None before the first reading."""
+        if not self.enabled or not self.started:
+            return None
+        self.positions_m = self.bank.predict()[:, 0].tolist()
+        return self.positions_m
+
+    @property
+    def speeds_mps(self) -> Array:
+        """Filtered wheel speeds [m/s] (zeros when disabled)."""
+        return self.bank.state[:, 1].copy() if self.enabled else np.zeros(4)
 
 
 class Odometry:
