@@ -220,7 +220,9 @@ def test_onset_phase_sweep_on_a_shipped_subject():
         assert r["detection_latency_s"] is not None and 0.0 <= r["detection_latency_s"] <= dt + 1e-9
         assert r["peak_support_force_n"] <= r["slip_force_limit_n"] + 1e-9
         assert r["response_time_s"] is not None and 0.0 <= r["response_time_s"] < 2.5, r  # at rest, and staying
-        assert r["critical_distance_m"] is not None and r["critical_distance_m"] < 0.1, r
+        # the walker goes on until its stop ends under the torso (tunnel.stop_under_torso): at most
+        # v (max_coast_s + shaped stop) = 0.4 m/s x 0.54 s = 0.22 m for this 0.4 m/s subject
+        assert r["critical_distance_m"] is not None and r["critical_distance_m"] < 0.25, r
     for r in rows["sgc"]:
         if r["detection_latency_s"] is not None and r["detection_latency_s"] < 0.1:
             assert r["patient_caught"], r

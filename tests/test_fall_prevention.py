@@ -225,7 +225,9 @@ def test_five_subjects_detection_and_honest_response_time(rows):
         # issue 11's support law (zero-vibration stop, critically damped hold): at rest within 1 s and staying
         # there -- the rebounding law of before took 1.6 s -- within 8 cm, no rebound above the rest speed
         assert r["response_time_s"] is not None and r["response_time_s"] < 1.0, r
-        assert r["critical_distance_m"] is not None and r["critical_distance_m"] < 0.08, r
+        # the stop ends under the torso (tunnel.stop_under_torso): the walker goes on by at most
+        # v (max_coast_s + shaped stop) = 0.45 m/s x 0.54 s = 0.244 m for these 0.3-0.45 m/s walkers
+        assert r["critical_distance_m"] is not None and r["critical_distance_m"] < 0.25, r
     resp = np.mean([r["response_time_s"] for r in detected])
     crit = np.mean([r["critical_distance_m"] for r in detected])
     print(f"\nmean response time {resp:.2f} s (thesis 0.8 s); mean critical distance {crit:.3f} m (thesis 0.06 m)")

@@ -283,6 +283,22 @@ class TunnelConfig:
         "begin the support with the platform's zero-vibration stop (eq 5.3; tunnel.zv_shaper) and latch the anchor where it ends",
         choices=None,
     )
+    stop_under_torso: bool = param(
+        True,
+        "-",
+        "with shaped_stop: keep the walker's speed after the trigger until its stop ends under the torso "
+        "(p + F/K_i, section 5.2), where the body-weight-support harness (section 3.2) restores the fall "
+        "(tunnel.coast_time; issue 11)",
+        choices=None,
+    )
+    max_coast_s: float = param(
+        0.4,
+        "s",
+        "longest the walker keeps its speed after a trigger (stop_under_torso): 0.32 m at 0.8 m/s, the "
+        "lead b0 v / K_i of a user pushing a brisk walker",
+        lo=0.0,
+        hi=2.0,
+    )
     speed_filter_bandwidth_rad_s: float = param(
         15.0,
         "rad/s",

@@ -182,7 +182,7 @@ class Controller:
         self.marks = [0.0] * 9
         self.trigger = make_trigger(cfg.trigger, self.dt_s)
         self._zone = isinstance(self.trigger, SafetyZone)
-        self.fall = FallPrevention(cfg.tunnel, cfg.plant)
+        self.fall = FallPrevention(cfg.tunnel, cfg.plant, cfg.interaction)
         self.speed = SpeedObserver(cfg.tunnel.speed_filter_bandwidth_rad_s, self.dt_s)
         self.log = RateLimitedLog()
         self.reset(alphas0_rad)
@@ -416,7 +416,12 @@ class Controller:
         # admittance reference and the support law
         u_ref = self.admittance.reference(self.u_prev, np.array(wrench))
         tunnel = None
-        if self._zone or self.fall.tunnel_on:
+        if not self._zone and self.fall.coasting:
+            # the walker keeps its trigger speed until its shaped stop will end under the torso
+            # (FallPrevention.coast_s): no tunnel force yet, the wheel box still hard
+            v0 = self.fall.v0_mps
+            u_ref = np.array([c * v0[0] + s * v0[1], -s * v0[0] + c * v0[1], u_ref[2]])
+        elif self._zone or self.fall.tunnel_on:
             tunnel = self._tunnel_inputs(pos.copy(), np.array(vel_cmd_world), np.array(force_world), heading)
         t = odo.frame.t  # T at the caster angles now, built once by the odometry
         marks[5] = time.perf_counter()

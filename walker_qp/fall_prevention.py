@@ -42,8 +42,8 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from walker_qp.config import PlantConfig, TunnelConfig
-from walker_qp.tunnel import shaped_stop_distance, stop_profile
+from walker_qp.config import InteractionConfig, PlantConfig, TunnelConfig
+from walker_qp.tunnel import coast_time, shaped_stop_distance, stop_profile
 from walker_qp.xcom import StateVariableFilter
 
 Array = NDArray[np.float64]
@@ -83,6 +83,7 @@ class FallPrevention:
 
     cfg: TunnelConfig
     plant: PlantConfig = field(default_factory=PlantConfig)
+    interaction: InteractionConfig = field(default_factory=InteractionConfig)
 
     def __post_init__(self) -> None:
         self.reset()
@@ -98,6 +99,7 @@ class FallPrevention:
         self.v0_mps = np.zeros(2)
         self.stopping = False
         self._stop_ending = False
+        self.coast_s = 0.0
 
     @property
     def tunnel_on(self) -> bool:
@@ -108,11 +110,19 @@ class FallPrevention:
         if self.state is TunnelState.HOLDING:
             self.state = TunnelState.RELEASING
 
+    @property
+    def coasting(self) -> bool:
+        """The walker keeps its trigger speed (``stop_under_torso``): no tunnel rows yet."""
+        return self.stopping and self.since_trigger_s < self.coast_s - 1e-9
+
     def stop_velocity(self) -> Array | None:
         """The shaped stop's command [m/s, world] while it lasts, else None."""
         if not self.stopping:
             return None
-        return stop_profile(self.since_trigger_s, self.v0_mps, self.plant.zeta, self.plant.wn_rad_s)
+        return self._profile()
+
+    def _profile(self) -> Array | None:
+        return stop_profile(self.since_trigger_s, self.v0_mps, self.plant.zeta, self.plant.wn_rad_s, self.coast_s)
 
     def law_velocity(self, command_velocity_mps: Array) -> Array:
         """The velocity the tunnel law (eq 7.26, ``a = (v+ - v)/dt``) starts from this cycle.
@@ -163,7 +173,7 @@ class FallPrevention:
         self.since_trigger_s += dt_s
         if self.stopping and (
             self.state is not TunnelState.SUPPORTING
-            or stop_profile(self.since_trigger_s, self.v0_mps, self.plant.zeta, self.plant.wn_rad_s) is None
+            or self._profile() is None
         ):
             self.stopping, self._stop_ending = False, True
             f = None if force_world_n is None else np.asarray(force_world_n[:2], dtype=float)
@@ -180,8 +190,14 @@ class FallPrevention:
             self.v0_mps = v0
             self.since_trigger_s = 0.0
             self.stopping, self._stop_ending = c.shaped_stop, False
+            self.coast_s = 0.0
+            f = None if force_world_n is None else np.asarray(force_world_n[:2], dtype=float)
+            if c.shaped_stop and c.stop_under_torso and f is not None and np.all(np.isfinite(f)):
+                # the torso leads the walker by F/K_i (section 5.2): go on until the stop ends under it
+                pl = self.plant
+                self.coast_s = coast_time(v0, f / self.interaction.stiffness_n_m, pl.zeta, pl.wn_rad_s, c.max_coast_s)
             ahead = shaped_stop_distance(self.plant.zeta, self.plant.wn_rad_s) if c.shaped_stop else 0.0
-            self.anchor_m = p + ahead * v0
+            self.anchor_m = p + (self.coast_s + ahead) * v0
             self.ramp = 1.0
             self._calm_s = 0.0
             self.trigger_count += 1

@@ -138,13 +138,37 @@ def shaped_stop_distance(zeta: float, wn_rad_s: float) -> float:
     return 2.0 * zeta / wn_rad_s + a2 * t
 
 
-def stop_profile(t_since_s: float, v0: Array, zeta: float, wn_rad_s: float) -> Array | None:
+def stop_profile(
+    t_since_s: float, v0: Array, zeta: float, wn_rad_s: float, coast_s: float = 0.0
+) -> Array | None:
     """The ZV-shaped stop command [m/s] ``t_since_s`` after the trigger, or None once it is over.
 
-    ``A2 v0`` for the first half damped period, then 0 (the step ``v0 -> 0`` shaped
-    by :func:`zv_shaper`).
+    ``v0`` for ``coast_s`` (the walker goes on to stop under the torso, :func:`coast_time`), then
+    ``A2 v0`` for half a damped period, then 0 (the step ``v0 -> 0`` shaped by :func:`zv_shaper`).
     """
     _a1, a2, t = zv_shaper(zeta, wn_rad_s)
-    if t_since_s < t - 1e-9:
+    if t_since_s < coast_s - 1e-9:
+        return np.array(v0, dtype=float)
+    if t_since_s < coast_s + t - 1e-9:
         return a2 * np.asarray(v0, dtype=float)
     return None
+
+
+def coast_time(v0: Array, torso_offset_m: Array, zeta: float, wn_rad_s: float, max_coast_s: float) -> float:
+    """How long [s] the walker keeps its speed after a trigger so that its shaped stop ends under
+    the torso: ``(d . v0/|v0| - |v0| d_stop) / |v0|``, clipped to ``[0, max_coast_s]``.
+
+    ``torso_offset_m`` is the torso's position relative to the walker, ``F / K_i`` by the
+    interaction model of section 5.2 (a user pushing a walker at speed ``v`` through the
+    admittance leads it by ``b0 v / K_i``: 0.32 m at 0.8 m/s); ``d_stop`` is
+    :func:`shaped_stop_distance`.  The body-weight-support harness hangs from the walker
+    (section 3.2) and restores a falling torso towards the point under its attachment: a walker
+    stopped where the trigger found it leaves a forward or backward fall's rope pulling the
+    wrong way (docs/fall-prevention.md, "Support law").
+    """
+    v = np.asarray(v0, dtype=float)[:2]
+    speed = float(np.hypot(v[0], v[1]))
+    if speed < 1e-6:
+        return 0.0
+    ahead = float(np.dot(np.asarray(torso_offset_m, dtype=float)[:2], v)) / speed
+    return float(min(max((ahead - speed * shaped_stop_distance(zeta, wn_rad_s)) / speed, 0.0), max_coast_s))
