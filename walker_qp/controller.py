@@ -261,16 +261,16 @@ class Controller:
         if not self.fall.tunnel_on:
             return None
         k = np.full(2, tun.stiffness_n_m)
-        self.fall.anchor_m = drag_anchor(pos, self.fall.anchor_m, k, self.filter.builder.max_spring_force_n)
+        reach = self.filter.builder.max_spring_force_n
+        if self.fall.stopping:
+            # the shaped stop: a spring about the planned stop, no damper (the ZV-shaped command is the
+            # damping; a damper on v+ would read the plan itself as a push and cap it at 80 N)
+            anchor, b = drag_anchor(pos, self.fall.stop_anchor(), k, reach), np.zeros(2)
+        else:
+            self.fall.anchor_m = drag_anchor(pos, self.fall.anchor_m, k, reach)
+            anchor, b = self.fall.anchor_m, np.full(2, tun.damping_ns_m)
         return TunnelInputs(
-            self.fall.ramp,
-            heading,
-            pos,
-            self.fall.law_velocity(vel_cmd_world),
-            self.fall.anchor_m,
-            force_world,
-            k,
-            np.full(2, tun.damping_ns_m),
+            self.fall.ramp, heading, pos, self.fall.law_velocity(vel_cmd_world), anchor, force_world, k, b
         )
 
     def _zone_inputs(self, pos: Array, vel: Array, force: Array, heading: float) -> TunnelInputs | None:

@@ -43,7 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from walker_qp.config import InteractionConfig, PlantConfig, TunnelConfig
-from walker_qp.tunnel import coast_time, shaped_stop_distance, stop_profile
+from walker_qp.tunnel import coast_time, shaped_stop_distance, stop_displacement, stop_profile
 from walker_qp.xcom import StateVariableFilter
 
 Array = NDArray[np.float64]
@@ -100,6 +100,7 @@ class FallPrevention:
         self.stopping = False
         self._stop_ending = False
         self.coast_s = 0.0
+        self.origin_m = np.zeros(2)
 
     @property
     def tunnel_on(self) -> bool:
@@ -120,6 +121,13 @@ class FallPrevention:
         if not self.stopping:
             return None
         return self._profile()
+
+    def stop_anchor(self) -> Array:
+        """The anchor while the shaped stop lasts: where the planned stop has the platform now
+        (:func:`walker_qp.tunnel.stop_displacement`), so the tunnel's spring acts on the deviation
+        from the plan, and the stop is not capped by the 80 N rows as if it were a push."""
+        pl = self.plant
+        return self.origin_m + stop_displacement(self.since_trigger_s, self.v0_mps, pl.zeta, pl.wn_rad_s, self.coast_s)
 
     def _profile(self) -> Array | None:
         return stop_profile(self.since_trigger_s, self.v0_mps, self.plant.zeta, self.plant.wn_rad_s, self.coast_s)
@@ -171,10 +179,7 @@ class FallPrevention:
         self.event = ""
         s = self.state
         self.since_trigger_s += dt_s
-        if self.stopping and (
-            self.state is not TunnelState.SUPPORTING
-            or self._profile() is None
-        ):
+        if self.stopping and (self.state is not TunnelState.SUPPORTING or self._profile() is None):
             self.stopping, self._stop_ending = False, True
             f = None if force_world_n is None else np.asarray(force_world_n[:2], dtype=float)
             if f is not None and np.all(np.isfinite(f)):
@@ -197,6 +202,7 @@ class FallPrevention:
                 pl = self.plant
                 self.coast_s = coast_time(v0, f / self.interaction.stiffness_n_m, pl.zeta, pl.wn_rad_s, c.max_coast_s)
             ahead = shaped_stop_distance(self.plant.zeta, self.plant.wn_rad_s) if c.shaped_stop else 0.0
+            self.origin_m = p.copy()
             self.anchor_m = p + (self.coast_s + ahead) * v0
             self.ramp = 1.0
             self._calm_s = 0.0

@@ -138,9 +138,7 @@ def shaped_stop_distance(zeta: float, wn_rad_s: float) -> float:
     return 2.0 * zeta / wn_rad_s + a2 * t
 
 
-def stop_profile(
-    t_since_s: float, v0: Array, zeta: float, wn_rad_s: float, coast_s: float = 0.0
-) -> Array | None:
+def stop_profile(t_since_s: float, v0: Array, zeta: float, wn_rad_s: float, coast_s: float = 0.0) -> Array | None:
     """The ZV-shaped stop command [m/s] ``t_since_s`` after the trigger, or None once it is over.
 
     ``v0`` for ``coast_s`` (the walker goes on to stop under the torso, :func:`coast_time`), then
@@ -152,6 +150,21 @@ def stop_profile(
     if t_since_s < coast_s + t - 1e-9:
         return a2 * np.asarray(v0, dtype=float)
     return None
+
+
+def stop_displacement(t_since_s: float, v0: Array, zeta: float, wn_rad_s: float, coast_s: float = 0.0) -> Array:
+    """Where the platform is expected [m, from its position at the trigger] ``t_since_s`` into the
+    planned stop (:func:`stop_profile`): the command's integral plus the platform's velocity lag
+    (eq 5.3, ``2 zeta / omega_n`` per unit of speed still to shed).  At the end it is
+    ``v0 (coast_s + shaped_stop_distance)``, the anchor of the hold.
+    """
+    v = np.asarray(v0, dtype=float)
+    _a1, a2, t = zv_shaper(zeta, wn_rad_s)
+    tc = min(max(t_since_s, 0.0), coast_s)
+    ts = min(max(t_since_s - coast_s, 0.0), t)
+    cmd = stop_profile(t_since_s, v, zeta, wn_rad_s, coast_s)
+    left = v if cmd is None else v - cmd
+    return v * (tc + a2 * ts) + (2.0 * zeta / wn_rad_s) * left
 
 
 def coast_time(v0: Array, torso_offset_m: Array, zeta: float, wn_rad_s: float, max_coast_s: float) -> float:
