@@ -169,7 +169,7 @@ def stop_displacement(t_since_s: float, v0: Array, zeta: float, wn_rad_s: float,
 
 def coast_time(v0: Array, torso_offset_m: Array, zeta: float, wn_rad_s: float, max_coast_s: float) -> float:
     """How long [s] the walker keeps its speed after a trigger so that its shaped stop ends under
-    the torso: ``(d . v0/|v0| - |v0| d_stop) / |v0|``, clipped to ``[0, max_coast_s]``.
+    the torso: ``(d·v0/|v0| - |v0| d_stop) / |v0|``, clipped to ``[0, max_coast_s]``.
 
     ``torso_offset_m`` is the torso's position relative to the walker, ``F / K_i`` by the
     interaction model of section 5.2 (a user pushing a walker at speed ``v`` through the
