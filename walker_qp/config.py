@@ -143,6 +143,24 @@ class EstimatorConfig:
     torso_measurement_std_m: float = param(
         0.004, "m", "torso reading p + F/K: encoder and F/T noise (section 3.3)", lo=0.0, hi=1.0, lo_open=True
     )
+    encoder_jerk_density: float = param(
+        100.0,
+        "m^2/s^5",
+        "spectral density of the white jerk driving each wheel in the encoder Kalman filter before the odometry "
+        "(continuous-time, so the same model at every rate; issue 11). The platform's stop from 0.5 m/s through "
+        "eq 5.6 peaks at v0 wn^2 ~ 60 m/s^3: with the +-1 cm encoders of section 3.3 the filter's bandwidth is "
+        "(q / (sigma^2 dt))^(1/6) ~ 31 rad/s at 100 Hz and 46 rad/s at 1 kHz, 3-4x the platform's 10.6 rad/s",
+        lo=0.0,
+        hi=1e8,
+        lo_open=True,
+    )
+    encoder_filter: bool = param(
+        True,
+        "-",
+        "filter each wheel's encoder reading (eqs 6.2-6.9, white jerk, R from section 3.3) before the odometry; "
+        "false = the raw readings (their noise, through the caster kinematics, drifts the pose ~ rate x sigma^2/D)",
+        choices=None,
+    )
 
 
 @dataclass(frozen=True)
@@ -264,6 +282,22 @@ class TunnelConfig:
         "-",
         "begin the support with the platform's zero-vibration stop (eq 5.3; tunnel.zv_shaper) and latch the anchor where it ends",
         choices=None,
+    )
+    stop_under_torso: bool = param(
+        True,
+        "-",
+        "with shaped_stop: keep the walker's speed after the trigger until its stop ends under the torso "
+        "(p + F/K_i, section 5.2), where the body-weight-support harness (section 3.2) restores the fall "
+        "(tunnel.coast_time; issue 11)",
+        choices=None,
+    )
+    max_coast_s: float = param(
+        0.4,
+        "s",
+        "longest the walker keeps its speed after a trigger (stop_under_torso): 0.32 m at 0.8 m/s, the "
+        "lead b0 v / K_i of a user pushing a brisk walker",
+        lo=0.0,
+        hi=2.0,
     )
     speed_filter_bandwidth_rad_s: float = param(
         15.0,
