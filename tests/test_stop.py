@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import event, given, settings
+from hypothesis import assume, event, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
@@ -54,6 +54,7 @@ def lp_margin(p: np.ndarray, t: np.ndarray, step: float) -> float:
 
 def check_stop(p: np.ndarray, t1: np.ndarray, step: float) -> str:
     """One stop step from ``p`` at the wheel matrix ``t1``: the invariants, and how it was decided."""
+    assume(np.all(np.isfinite(p)))  # a subnormal direction scaled to the box (a non-finite one: the last test)
     stop = StopStep(W, step, L)
     u = stop(p, t1)
     event(stop.last)
