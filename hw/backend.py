@@ -269,7 +269,8 @@ class CanBackend(WalkerBackend):
         self._syncs += 1
         self._vtime = self._syncs * self.dt_s
         self._sync_wall = time.monotonic()
-        answer = self._answer_seq()
+        # the walk's cycles only: start-up keeps its own short waits (boot-up, SDO and NMT run on the wall clock)
+        answer = self._answer_seq() if timeout_s is None else None
         if not self.port.send("SYNC"):
             answer = None  # no SYNC went out: no answer to wait for
         if timeout_s is None:
