@@ -1,4 +1,4 @@
-"""Fit the XCoM trigger's thresholds on the TUNING population: ``python -m sim.tune_trigger``.
+"""Fit the XCoM or stride-comb trigger's thresholds on the TUNING population: ``python -m sim.tune_trigger``.
 
 Every trial of the tuning population (``sim.subjects.TUNING_SEEDS``; never the
 validation seeds) is run closed loop with the tunnel off (``trigger.kind =
@@ -14,6 +14,13 @@ envelope), so the tuning walking gives no false trigger and every threshold
 is a distance in metres that normal gait reached on the tuning subjects.  The
 script prints the ``[trigger]`` TOML table, and the tuning figures (detection,
 latency) those thresholds give -- figures from the tuning set, not results.
+
+``--trigger stride_comb`` (:mod:`walker_qp.stride_comb`): the same recordings replay the
+real :class:`StrideCombTrigger`, and each of its three thresholds (lateral, forward,
+backward velocity change) is the smallest, in 5 mm/s steps, whose own false triggers over
+the tuning no-fall walking stay within a third of ``--fp-per-hour``: a stated false-alarm
+budget, not a margin over the worst case (which, for this trigger as for XCoM, leaves
+thresholds no fall reaches).
 """
 
 from __future__ import annotations
@@ -49,7 +56,8 @@ COLUMNS = {"dev": 1, "rel": 3, "comb": 5}
 def record(job: tuple[Scenario, float]) -> dict[str, Any]:
     """One trial closed loop with the tunnel off; the trigger inputs of every cycle.
 
-    Columns: ``t, reading x, y, walker x, y, heading`` (NaN reading: force invalid).
+    Columns: ``t, reading x, y, walker x, y, heading, commanded twist v_fwd, v_lat`` (NaN reading:
+    force invalid).
     """
     sc, rate = job
     cfg = trial_config(sc, {"trigger": {"kind": "none"}, "control": {"rate_hz": rate}})
@@ -59,20 +67,29 @@ def record(job: tuple[Scenario, float]) -> dict[str, Any]:
 
     def tap(inp: Any) -> bool:  # the controller's own trigger inputs, every cycle
         r, w = inp.torso_reading_m, inp.walker_position_m
-        rows.append((inp.t_s, float(r[0]), float(r[1]), float(w[0]), float(w[1]), float(inp.walker_heading_rad)))
+        u = inp.walker_velocity_mps
+        rows.append(
+            (inp.t_s, float(r[0]), float(r[1]), float(w[0]), float(w[1]), float(inp.walker_heading_rad), u[0], u[1])
+        )
         return inner(inp)
 
     ctl.trigger.update = tap  # type: ignore[method-assign]
     backend = InMemoryBackend(cfg, sc)
     meas = backend.reset()
+    walking = []  # the exposure of a false-trigger rate: the patient's path moves (the evaluator's own rule)
     for _ in range(round(sc.total_duration_s / cfg.dt_s)):
         meas = backend.step(ctl.step(meas))
+        walking.append(bool(backend.world.patient.state.walking))
     return {
+        "walking": np.array(walking),
         "name": sc.name,
         "fall": None if sc.fall is None else (sc.fall.onset_s, sc.fall.direction),
         "dt_s": cfg.dt_s,
         "inputs": np.array(rows),
         "fell": bool(backend.truth().get("fallen", False)),
+        "fell_at": (
+            backend.world.patient.state.outcome_time_s if backend.world.patient.state.outcome == "fell" else None
+        ),
         "tags": dict(getattr(sc, "tags", {}) or {}),
     }
 
@@ -90,7 +107,7 @@ def features(rec: dict[str, Any], cfg: TriggerConfig | None = None) -> np.ndarra
     from walker_qp.triggers import TriggerInputs
 
     z2 = np.zeros(2)
-    for k, (t, rx, ry, wx, wy, psi) in enumerate(rec["inputs"]):
+    for k, (t, rx, ry, wx, wy, psi) in enumerate(rec["inputs"][:, :6]):
         trig.update(
             TriggerInputs(
                 t,
@@ -165,6 +182,117 @@ def tuning_figures(
     }
 
 
+# -- the stride-comb trigger (walker_qp/stride_comb.py) -------------------------------------
+
+#: Threshold keys of the stride-comb trigger per direction.
+COMB_KEYS = {"forward": "comb_forward_mps", "backward": "comb_backward_mps", "left": "comb_lateral_mps", "right": "comb_lateral_mps"}
+#: Two detections closer than this are one event (a trigger holds the walker for longer).
+EVENT_GAP_S = 2.0
+
+
+def comb_replay(rec: dict[str, Any], cfg: TriggerConfig | None = None) -> dict[str, np.ndarray]:
+    """Replay :class:`StrideCombTrigger` (thresholds out of reach) on a recorded input stream.
+
+    Returns the grid times, the residual ``(forward, lateral)`` [m/s] and whether the trigger
+    was judging (period known, warmed up) at each grid sample, and the walking flag there.
+    """
+    from walker_qp.stride_comb import StrideCombTrigger
+    from walker_qp.triggers import TriggerInputs
+
+    base = cfg or TriggerConfig()
+    tcfg = replace(base, **{k: OUT_OF_REACH_M for k in set(COMB_KEYS.values())})
+    trig = StrideCombTrigger(tcfg, rec["dt_s"])
+    z2 = np.zeros(2)
+    t_out, r_out, live_out, walk_out = [], [], [], []
+    last = -1
+    for row, walking in zip(rec["inputs"], rec["walking"], strict=True):
+        u = (float(row[6]), float(row[7]), 0.0) if row.shape[0] > 7 else (0.0, 0.0, 0.0)
+        trig.update(
+            TriggerInputs(
+                row[0], rec["dt_s"], z2, z2, z2, 0.0, 0.0, u,
+                torso_reading_m=row[1:3], walker_heading_rad=float(row[5]), walker_position_m=row[3:5],
+            )
+        )
+        if trig.count != last:  # a new grid sample
+            last = trig.count
+            t_out.append(row[0])
+            r_out.append(trig.residual.copy())
+            live_out.append(trig.judging)
+            walk_out.append(walking)
+    return {"t": np.array(t_out), "r": np.array(r_out), "live": np.array(live_out), "walking": np.array(walk_out)}
+
+
+def comb_events(rep: dict[str, np.ndarray], name: str, threshold: float, persist: int, until_s: float) -> list[float]:
+    """Detection times of one direction before ``until_s`` (the trigger's own rule: over the threshold
+    for ``persist`` grid samples), events closer than :data:`EVENT_GAP_S` merged."""
+    i, sign = {"forward": (0, 1.0), "backward": (0, -1.0), "left": (1, 1.0), "right": (1, -1.0)}[name]
+    over = (sign * rep["r"][:, i] > threshold) & rep["live"]
+    run, out = 0, []
+    for t, o in zip(rep["t"], over, strict=True):
+        if t >= until_s:
+            break
+        run = run + 1 if o else 0
+        if run == persist and (not out or t - out[-1] > EVENT_GAP_S):
+            out.append(float(t))
+    return out
+
+
+def fit_comb(
+    recs: list[dict[str, Any]], reps: list[dict[str, np.ndarray]], per_hour: float, persist: int
+) -> dict[str, float]:
+    """Each threshold: the smallest velocity change (0.005 m/s steps) whose own false triggers over
+    the tuning no-fall walking stay within ``per_hour / 3`` per hour (three thresholds share it)."""
+    hours = sum(float(r["walking"][: _onset_index(r)].sum()) * r["dt_s"] for r in recs) / 3600.0
+    out: dict[str, float] = {}
+    for key, names in (
+        ("comb_lateral_mps", ("left", "right")),
+        ("comb_forward_mps", ("forward",)),
+        ("comb_backward_mps", ("backward",)),
+    ):
+        th = 0.05
+        while th < 2.0:
+            n = sum(
+                len(comb_events(rep, nm, th, persist, r["fall"][0] if r["fall"] else math.inf))
+                for r, rep in zip(recs, reps, strict=True)
+                for nm in names
+            )
+            if n <= per_hour / 3.0 * hours:
+                break
+            th = round(th + 0.005, 3)
+        out[key] = th
+    return out
+
+
+def _onset_index(rec: dict[str, Any]) -> int:
+    if not rec["fall"]:
+        return len(rec["walking"])
+    return int(np.searchsorted(rec["inputs"][:, 0], rec["fall"][0]))
+
+
+def comb_figures(
+    recs: list[dict[str, Any]], reps: list[dict[str, np.ndarray]], th: dict[str, float], persist: int
+) -> dict[str, Any]:
+    """False triggers per hour of tuning walking, detection and latency of the tuning falls (offline)."""
+    hours = sum(float(r["walking"][: _onset_index(r)].sum()) * r["dt_s"] for r in recs) / 3600.0
+    false, lat, missed = 0, [], []
+    for r, rep in zip(recs, reps, strict=True):
+        onset = r["fall"][0] if r["fall"] else math.inf
+        ev = sorted(t for nm in COMB_KEYS for t in comb_events(rep, nm, th[COMB_KEYS[nm]], persist, math.inf))
+        false += sum(1 for k, t in enumerate(ev) if t < onset and (k == 0 or t - ev[k - 1] > EVENT_GAP_S))
+        if r["fall"]:
+            hit = [t for t in ev if t >= onset and (not r["fell_at"] or t < r["fell_at"])]
+            (lat.append(hit[0] - onset) if hit else missed.append(r["name"]))
+    return {
+        "walking_h": round(hours, 3),
+        "false_triggers_per_hour": round(false / hours, 1) if hours else None,
+        "falls": len(lat) + len(missed),
+        "detected": len(lat),
+        "latency_s_p50": float(np.percentile(lat, 50)) if lat else None,
+        "latency_s_p95": float(np.percentile(lat, 95)) if lat else None,
+        "missed": missed,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     from sim.subjects import TUNING_SEEDS, generate_population
 
@@ -176,6 +304,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--margin", type=float, default=1.15, help="threshold = margin x largest no-fall value")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--trigger", choices=("xcom", "stride_comb"), default="xcom", help="which trigger's thresholds to fit"
+    )
+    p.add_argument(
+        "--fp-per-hour",
+        type=float,
+        default=30.0,
+        help="stride_comb: false triggers per hour of tuning walking the three thresholds may share",
+    )
     args = p.parse_args(argv)
     bad = sorted(set(args.seeds) - set(TUNING_SEEDS))
     if bad:
@@ -192,9 +329,15 @@ def main(argv: list[str] | None = None) -> int:
             recs = list(ex.map(record, jobs, chunksize=1))
     else:
         recs = [record(j) for j in jobs]
-    feats = [features(r, base) for r in recs]
-    th = fit(recs, feats, args.margin, base.xcom_warmup_s)
-    figs = tuning_figures(recs, feats, th, base.xcom_persist_s)
+    if args.trigger == "stride_comb":
+        persist = max(1, round(base.comb_persist_s / base.comb_grid_s))
+        reps = [comb_replay(r, base) for r in recs]
+        th = fit_comb(recs, reps, args.fp_per_hour, persist)
+        figs = comb_figures(recs, reps, th, persist)
+    else:
+        feats = [features(r, base) for r in recs]
+        th = fit(recs, feats, args.margin, base.xcom_warmup_s)
+        figs = tuning_figures(recs, feats, th, base.xcom_persist_s)
     if args.json:
         print(json.dumps({"thresholds": th, "tuning": figs}))
     else:
@@ -204,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"# tuning set ({len(scs)} trials, seeds {args.seeds}, {args.rate_hz:g} Hz): detected "
             f"{figs['detected']}/{figs['falls']}, latency p50 {figs['latency_s_p50']}, p95 {figs['latency_s_p95']}"
+            + (f", false triggers {figs['false_triggers_per_hour']}/h" if "false_triggers_per_hour" in figs else "")
         )
     return 0
 

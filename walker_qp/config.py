@@ -289,7 +289,7 @@ class TriggerConfig:
         "sgc",
         "-",
         "which trigger arms the tunnel: sgc = the thesis section 7.4 (default: measured better than xcom on the validation sample, docs/fall-prevention.md)",
-        choices=("xcom", "sgc", "safety_zone", "none"),
+        choices=("stride_comb", "xcom", "sgc", "safety_zone", "none"),
     )
     sgc_delta_m2_s2: float = param(0.01, "m^2/s^2", "delta of eq 7.23", lo=0.0, hi=10.0, lo_open=True)
     sgc_step_time_s: float = param(0.55, "s", "EMA time constant = step time (section 7.4)", lo=0.05, hi=10.0)
@@ -446,6 +446,81 @@ class TriggerConfig:
         "XCoM against the last stride, backward: about one step length of brisk gait: the XCoM beyond the front/rear foot (Hof 2005)",
         lo=0.0,
         hi=5.0,
+        lo_open=True,
+    )
+    comb_grid_s: float = param(
+        0.01,
+        "s",
+        "stride_comb: the detector's own time grid (readings averaged over each interval): the same filters at 100-1000 Hz",
+        lo=0.001,
+        hi=0.05,
+    )
+    comb_filter_bandwidth_rad_s: float = param(
+        20.0,
+        "rad/s",
+        "stride_comb: critically damped velocity filter on the torso reading (delay 2/w = 0.1 s; noise at 100 Hz ~ w^1.5)",
+        lo=1.0,
+        hi=200.0,
+    )
+    comb_window_s: float = param(
+        0.15,
+        "s",
+        "stride_comb: H, the fall's time scale: a trip or a giving knee changes the torso velocity within ~0.1 s, voluntary gait over >= 0.5 s",
+        lo=0.01,
+        hi=1.0,
+    )
+    comb_stride_min_s: float = param(0.6, "s", "stride_comb: shortest stride period searched", lo=0.1, hi=5.0)
+    comb_stride_max_s: float = param(
+        2.2, "s", "stride_comb: longest stride period searched (population strides 0.95-2.0 s)", lo=0.2, hi=10.0
+    )
+    comb_period_window_s: float = param(
+        1.0, "s", "stride_comb: the stride period is the lag that best predicts the last this long", lo=0.1, hi=10.0
+    )
+    comb_persist_s: float = param(
+        0.05, "s", "stride_comb: a threshold must be exceeded this long (five grid samples: not a noise spike)", lo=0.0, hi=1.0
+    )
+    comb_warmup_s: float = param(
+        1.0, "s", "stride_comb: no decision in the first second (the filter and the history settle)", lo=0.0, hi=30.0
+    )
+    comb_innovation_sigmas: float = param(
+        3.0,
+        "-",
+        "stride_comb: the residual must also exceed this many times its own recent RMS (an innovation test: gait that has just not repeated itself -- a start, a stop, a side step -- is judged against its own prediction error)",
+        lo=0.0,
+        hi=100.0,
+    )
+    comb_innovation_time_s: float = param(
+        1.0, "s", "stride_comb: time constant of the residual's running mean square (about a stride)", lo=0.01, hi=30.0
+    )
+    comb_innovation_gap_s: float = param(
+        0.3,
+        "s",
+        "stride_comb: the running mean square lags this much, so a fall's own rise (within ~0.2 s) does not raise its threshold",
+        lo=0.01,
+        hi=5.0,
+    )
+    comb_lateral_mps: float = param(
+        0.2,
+        "m/s",
+        "stride_comb: lateral velocity change over H beyond the stride prediction (fitted on the tuning population, sim/tune_trigger.py)",
+        lo=0.0,
+        hi=10.0,
+        lo_open=True,
+    )
+    comb_forward_mps: float = param(
+        0.2,
+        "m/s",
+        "stride_comb: forward velocity change over H beyond the stride prediction (fitted on the tuning population, sim/tune_trigger.py)",
+        lo=0.0,
+        hi=10.0,
+        lo_open=True,
+    )
+    comb_backward_mps: float = param(
+        0.2,
+        "m/s",
+        "stride_comb: backward velocity change over H beyond the stride prediction (fitted on the tuning population, sim/tune_trigger.py)",
+        lo=0.0,
+        hi=10.0,
         lo_open=True,
     )
     zone_y1_m: float = param(

@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from walker_qp.config import TriggerConfig
+from walker_qp.stride_comb import StrideCombTrigger
 from walker_qp.xcom import XcomTrigger
 
 Array = NDArray[np.float64]
@@ -281,7 +282,7 @@ class NoTrigger:
         return False
 
 
-Trigger = XcomTrigger | StableGaitCriterion | SafetyZone | NoTrigger
+Trigger = StrideCombTrigger | XcomTrigger | StableGaitCriterion | SafetyZone | NoTrigger
 
 
 def make_trigger(cfg: TriggerConfig, dt_s: float | None = None) -> Trigger:
@@ -289,6 +290,8 @@ def make_trigger(cfg: TriggerConfig, dt_s: float | None = None) -> Trigger:
     whose filters are discretised from continuous time)."""
     if cfg.kind == "xcom":
         return XcomTrigger(cfg, dt_s)
+    if cfg.kind == "stride_comb":
+        return StrideCombTrigger(cfg, dt_s)
     kinds: dict[str, type[StableGaitCriterion] | type[SafetyZone] | type[NoTrigger]] = {
         "sgc": StableGaitCriterion,
         "safety_zone": SafetyZone,

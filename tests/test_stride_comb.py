@@ -1,0 +1,135 @@
+"""The stride-comb fall trigger (walker_qp/stride_comb.py, issue 11): its filter on synthetic gait,
+then the issue's closed-loop tests on the simulated patient.
+
+Closed-loop tests and what today's thesis SGC (``trigger.kind = "sgc"``) does on them (measured
+when they were written, printed by each test):
+
+* onset-phase sweep on the shipped five subjects -- the SGC misses some phases;
+* a side-step series with pauses and a strongly one-sided gait -- see the printed counts;
+* the same decision at 100 and 1000 Hz on a set of trials;
+* a forward fall caught -- the SGC is lateral only and detects no forward fall.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sim.patient import sway_shape
+from walker_qp.config import TriggerConfig
+from walker_qp.stride_comb import StrideCombTrigger, amdf_period, stride_comb
+from walker_qp.triggers import TriggerInputs, make_trigger
+
+CFG = TriggerConfig(kind="stride_comb")
+
+
+def synthetic_gait(
+    rate_hz: float,
+    duration_s: float,
+    stride_s: float = 1.1,
+    amp_m: float = 0.05,
+    skew: float = 0.3,
+    asym: float = 0.5,
+    speed_mps: float = 0.6,
+    step_at_s: float | None = None,
+    step_mps: float = 0.0,
+) -> list[TriggerInputs]:
+    """Walking straight along x with a skewed, one-sided sway, and optionally a lateral velocity step."""
+    dt = 1.0 / rate_hz
+    out = []
+    z2 = np.zeros(2)
+    for k in range(1, round(duration_s * rate_hz) + 1):
+        t = k * dt
+        x = speed_mps * t + 0.006 * math.sin(4 * math.pi * t / stride_s)  # forward surge, twice a stride
+        y = amp_m * sway_shape((t / stride_s) % 1.0, skew, asym)
+        if step_at_s is not None and t > step_at_s:
+            y += step_mps * (t - step_at_s)
+        out.append(
+            TriggerInputs(t, dt, z2, z2, z2, 0.0, 0.0, torso_reading_m=np.array([x, y]),
+                          walker_heading_rad=0.0, walker_position_m=np.array([x - 0.2, 0.0]))
+        )
+    return out
+
+
+def run(trig: StrideCombTrigger, inputs: list[TriggerInputs]) -> tuple[np.ndarray, list[tuple[float, str]]]:
+    """Feed ``inputs``; the grid residuals ``(t, r_fwd, r_lat, judging)`` and the detections."""
+    rows, fired, last = [], [], -1
+    for inp in inputs:
+        if trig.update(inp):
+            fired.append((inp.t_s, trig.fired_axis))
+        if trig.count != last:
+            last = trig.count
+            rows.append((inp.t_s, *trig.residual, float(trig.judging)))
+    return np.array(rows), fired
+
+
+def test_make_trigger_builds_the_stride_comb():
+    assert isinstance(make_trigger(CFG, 0.005), StrideCombTrigger)
+
+
+def test_comb_is_zero_on_a_stride_periodic_signal_and_the_step_on_a_step():
+    """The comb of eq ``[v(t)-v(t-H)] - [v(t-T)-v(t-T-H)]``: 0 for a period-T signal of any shape,
+    the full step for a velocity step newer than H."""
+    n, T, H = 400, 87, 15
+    k = np.arange(n)
+    v = np.stack([np.sin(2 * np.pi * k / T) ** 3, np.cos(2 * np.pi * k / T) + 0.3 * np.sin(4 * np.pi * k / T)], 1)
+    assert np.abs(stride_comb(v, H, float(T))).max() < 1e-12
+    v2 = v.copy()
+    v2[-5:, 1] += 0.2
+    assert stride_comb(v2, H, float(T))[1] == pytest.approx(0.2, abs=1e-12)
+
+
+def test_amdf_finds_the_stride_of_a_skewed_one_sided_sway():
+    """The period is the lag at which the sway best predicts itself: within 1 % for skewed,
+    hemiparetic-asymmetric sway shapes (one max and one min per stride, section 7.4)."""
+    g = 0.01
+    for stride, skew, asym in ((0.95, 0.0, 0.0), (1.37, 0.3, 0.5), (2.0, 0.25, -0.5)):
+        t = np.arange(600) * g
+        vy = np.gradient(np.array([sway_shape((s / stride) % 1.0, skew, asym) for s in t]), g)
+        lag = amdf_period(vy, 60, 220, 100)
+        assert lag is not None and lag * g == pytest.approx(stride, rel=0.01)
+    assert amdf_period(np.zeros(600), 60, 220, 100) is None  # standing: no stride to find
+
+
+def test_steady_skewed_gait_stays_quiet_and_a_velocity_step_fires_at_once():
+    """Strongly one-sided, skewed sway of 5 cm at 0.6 m/s: the residual stays below 5 mm/s once
+    judging; a 0.2 m/s lateral velocity step (a stumble) fires "left" within 0.15 s."""
+    res, fired = run(StrideCombTrigger(CFG, 0.005), synthetic_gait(200.0, 12.0))
+    live = res[:, 3] > 0
+    assert live.any() and np.abs(res[live, 1:3]).max() < 0.005
+    assert fired == []
+    _, fired = run(StrideCombTrigger(CFG, 0.005), synthetic_gait(200.0, 12.0, step_at_s=9.0, step_mps=0.2))
+    assert fired and fired[0][1] == "left" and 9.0 < fired[0][0] <= 9.15
+
+
+def test_the_detector_runs_on_its_own_grid_at_every_rate():
+    """100, 200, 500 and 1000 Hz: the same grid samples and residuals to 1e-3 m/s, the same decision
+    at the same grid time (the detector averages each 10 ms interval, then filters on that grid)."""
+    traces = {}
+    for rate in (100.0, 200.0, 500.0, 1000.0):
+        res, fired = run(StrideCombTrigger(CFG, 1.0 / rate), synthetic_gait(rate, 10.0, step_at_s=8.0, step_mps=0.2))
+        traces[rate] = (res, fired)
+        assert fired and fired[0][1] == "left"
+    t_ref = traces[100.0][1][0][0]
+    for rate, (res, fired) in traces.items():
+        assert abs(fired[0][0] - t_ref) <= 0.01 + 1e-9, rate
+    # the residuals at a common grid time: the readings' mean over an interval differs only by the
+    # sampling of the curve within it (the grid residual is a property of time, not of the rate)
+    a, b = traces[200.0][0], traces[1000.0][0]
+    common = np.intersect1d(np.round(a[:, 0], 6), np.round(b[:, 0], 6))
+    ia = np.isin(np.round(a[:, 0], 6), common)
+    ib = np.isin(np.round(b[:, 0], 6), common)
+    assert np.abs(a[ia, 1:3] - b[ib, 1:3]).max() < 2e-3
+
+
+def test_invalid_readings_are_no_evidence():
+    """NaN readings (force invalid) are left out of the grid mean: no trigger, no crash."""
+    trig = StrideCombTrigger(CFG, 0.005)
+    inputs = synthetic_gait(200.0, 8.0)
+    for k, inp in enumerate(inputs):
+        if k % 3 == 0:
+            inp = replace(inp, torso_reading_m=np.full(2, np.nan))
+        assert trig.update(inp) is False

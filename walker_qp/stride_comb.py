@@ -1,0 +1,268 @@
+"""Stride-comb fall trigger (``trigger.kind = "stride_comb"``, issue 11).
+
+What physically distinguishes a fall from gait, as the walker sees the torso
+(the reading ``p_walker + F/K + (b/K) v_walker = p_t + (b/K) v_t``, section 5.2):
+
+* a fall starts with a **perturbation** -- a trip, a stumble, the stance knee
+  giving way -- that changes the torso's velocity within about 0.1 s (the
+  collapse time scale; 583 +- 255 ms from the start of descent to impact,
+  Choi et al. 2015), while voluntary gait changes its velocity over a step or
+  more (starts, stops, side steps, turns: >= 0.5 s);
+* gait is **stride-periodic**: the lateral sway (one maximum and one minimum
+  per stride, section 7.4) and the forward surge repeat every stride ``T``, of
+  any shape, skew or one-sided asymmetry (Lemma 7.1's premise, without its EMA
+  heuristic).
+
+So the trigger watches the change of the torso's velocity over the fall's time
+scale ``H`` (``comb_window_s``) *minus the change over the same window one
+stride earlier*, in the walker's heading frame (forward, lateral)::
+
+    r(t) = [v(t) - v(t - H)] - [v(t - T) - v(t - T - H)]      [m/s]
+
+a comb filter that is zero for any stride-periodic gait and equals the fall's
+own velocity change from its first sample on.  ``T`` is the lag at which the
+gait best predicts itself: the minimum of the average squared difference of
+the lateral velocity with itself (AMDF) over the last ``comb_period_window_s``,
+re-estimated every 0.1 s.  A direction fires when ``|r|`` exceeds its threshold
+for ``comb_persist_s``.  The thresholds [m/s] are velocity changes: fitted as a
+margin over the largest the tuning population's no-fall walking reached
+(``python -m sim.tune_trigger --trigger stride_comb``), never on validation.
+
+Rate independence by construction: the detector runs on its own fixed time grid
+(``comb_grid_s`` = 10 ms): the control-rate readings are averaged over each grid
+interval (100 Hz: one reading, 1000 Hz: ten), so every filter, lag, window and
+persistence is the same at 100-1000 Hz and only the noise (lower at higher
+rates) differs.  The velocity filter is critically damped, discretised exactly
+(first-order hold) on the grid.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from walker_qp.config import TriggerConfig
+from walker_qp.xcom import foh
+
+if TYPE_CHECKING:
+    from walker_qp.triggers import TriggerInputs
+
+Array = NDArray[np.float64]
+#: (name, axis in (forward, lateral), sign) of the four fall directions.
+DIRECTIONS: tuple[tuple[str, int, float], ...] = (
+    ("forward", 0, 1.0),
+    ("backward", 0, -1.0),
+    ("left", 1, 1.0),
+    ("right", 1, -1.0),
+)
+#: How often the stride period is re-estimated [s].
+PERIOD_UPDATE_S = 0.1
+
+
+def stride_comb(v: Array, lag_h: int, lag_t: float) -> Array:
+    """``[v(t) - v(t-H)] - [v(t-T) - v(t-T-H)]`` on a history ``v`` (oldest first, rows = samples).
+
+    ``lag_h`` is ``H`` in samples, ``lag_t`` is ``T`` in samples (fractional:
+    linear interpolation), both counted back from the newest row.
+    """
+    n = v.shape[0] - 1
+
+    def at(lag: float) -> Array:
+        pos = n - lag
+        i = math.floor(pos)
+        f = pos - i
+        return v[i] if f == 0.0 else v[i] + f * (v[i + 1] - v[i])
+
+    return (v[n] - v[n - lag_h]) - (at(lag_t) - at(lag_t + lag_h))
+
+
+def amdf_period(lateral: Array, lo: int, hi: int, window: int) -> float | None:
+    """Stride period [samples]: the lag in ``[lo, hi]`` minimising the mean squared difference
+    ``(x(s) - x(s - L))^2`` over the newest ``window`` samples of ``lateral``.
+
+    The first local minimum within 20 % of the global one wins (a multiple of the
+    period is as good a predictor; the period itself is the shortest); refined by
+    a parabola through the three neighbouring lags.  None without enough history
+    or without any sway (flat).
+    """
+    n = lateral.shape[0]
+    hi = min(hi, n - window - 1)  # a short history searches the lags it holds
+    if hi < lo + 2:
+        return None
+    x = lateral[n - window :]
+    # row j: the window lagged by hi - j samples (lags hi .. lo), one vectorised pass
+    past = np.lib.stride_tricks.sliding_window_view(lateral[n - window - hi : n - lo], window)
+    d = past - x
+    e = np.einsum("ij,ij->i", d, d)[::-1]  # lags lo .. hi
+    best = float(e.min())
+    if best <= 0.0 or float(e.max()) <= 1.2 * best:
+        return None
+    k = int(np.flatnonzero(e <= 1.2 * best)[0])
+    while k + 1 < e.size and e[k + 1] < e[k]:
+        k += 1
+    lag = float(lo + k)
+    if 0 < k < e.size - 1:
+        den = e[k - 1] - 2.0 * e[k] + e[k + 1]
+        if den > 0.0:
+            lag += 0.5 * (e[k - 1] - e[k + 1]) / den
+    return lag
+
+
+class StrideCombTrigger:
+    """Torso velocity change against the stride-periodic prediction, four directions.
+
+    Attributes
+    ----------
+    residual
+        ``(forward, lateral)`` comb residual ``r`` [m/s] at the newest grid sample.
+    period_s
+        Current stride period estimate [s].
+    fired_axis
+        ``forward``/``backward``/``left``/``right`` of the firing direction.
+    """
+
+    name = "stride_comb"
+
+    def __init__(self, cfg: TriggerConfig, dt_s: float | None = None) -> None:
+        self.cfg = cfg
+        g = cfg.comb_grid_s
+        self.grid_s = g
+        w = cfg.comb_filter_bandwidth_rad_s
+        ad, b0, b1 = foh(np.array([[0.0, 1.0], [-w * w, -2.0 * w]]), np.array([[0.0], [w * w]]), g)
+        self.ad, self.b0, self.b1 = ad, b0[:, 0], b1[:, 0]
+        self.lag_h = max(1, round(cfg.comb_window_s / g))
+        self.lo = max(1, round(cfg.comb_stride_min_s / g))
+        self.hi = max(self.lo + 2, round(cfg.comb_stride_max_s / g))
+        self.window = max(2, round(cfg.comb_period_window_s / g))
+        self.n_hist = self.window + self.hi + self.lag_h + 4
+        self.every = max(1, round(PERIOD_UPDATE_S / g))
+        self.persist = max(1, round(cfg.comb_persist_s / g))
+        self.gap = max(1, round(cfg.comb_innovation_gap_s / g))
+        self.k_var = 1.0 - math.exp(-g / cfg.comb_innovation_time_s)
+        self.thresholds = {
+            "forward": cfg.comb_forward_mps,
+            "backward": cfg.comb_backward_mps,
+            "left": cfg.comb_lateral_mps,
+            "right": cfg.comb_lateral_mps,
+        }
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every filter state and the history (the period restarts from its prior)."""
+        self.bin: int | None = None
+        self.acc = np.zeros(3)  # sum of (x, y, heading) over the current grid interval
+        self.acc_n = 0
+        self.state = np.zeros((2, 2))  # (x, y) rows: filtered position, velocity
+        self.u_prev: Array | None = None
+        self.hist = np.zeros((self.n_hist, 2))
+        self.count = 0
+        self.period_s = 2.0 * self.cfg.sgc_step_time_s
+        self.period_known = False
+        self.residual = np.zeros(2)
+        self.res_hist = np.zeros((self.gap + 1, 2))  # the residual's last gap + 1 grid samples
+        self.judged = 0
+        self.var_weight = 0.0
+        self.res_var = np.zeros(2)  # EMA of the residual's square, gap old: the gait's own prediction error
+        self.over = {d: 0 for d, _, _ in DIRECTIONS}
+        self.fired_axis = ""
+        self.score = 0.0
+        self.heading_ref: float | None = None
+
+    @property
+    def judging(self) -> bool:
+        """True once the gait has shown its period and the warm-up is over (decisions are made)."""
+        c = self.cfg
+        return (
+            self.period_known
+            and self.count * self.grid_s >= c.comb_warmup_s
+            and self.judged * self.grid_s >= c.comb_innovation_gap_s + 0.5 * c.comb_innovation_time_s
+        )
+
+    @property
+    def value(self) -> float:
+        """Largest ``|r| / threshold`` at the newest grid sample (> 1: over a threshold)."""
+        return self.score
+
+    def _grid_sample(self, z: Array, heading: float) -> bool:
+        """One grid sample: filter, heading frame, history, period, comb; True when a direction fires."""
+        if self.u_prev is None:
+            self.state[:, 0], self.state[:, 1] = z, 0.0
+            self.u_prev = z.copy()
+        self.state = self.ad @ self.state.T
+        self.state = self.state.T + np.outer(self.u_prev, self.b0) + np.outer(z, self.b1)
+        self.u_prev = z.copy()
+        vx, vy = self.state[:, 1]
+        c, s = math.cos(heading), math.sin(heading)
+        row = (c * vx + s * vy, -s * vx + c * vy)
+        if self.count < self.n_hist:
+            self.hist[self.count] = row
+        else:
+            self.hist[:-1] = self.hist[1:]
+            self.hist[-1] = row
+        self.count += 1
+        h = self.hist[: min(self.count, self.n_hist)]
+        if self.count % self.every == 0:
+            lag = amdf_period(h[:, 1], self.lo, self.hi, self.window)
+            if lag is not None:
+                self.period_s = lag * self.grid_s
+                self.period_known = True
+        if h.shape[0] < self.period_s / self.grid_s + self.lag_h + 2:
+            self.residual = np.zeros(2)
+            return False
+        self.residual = stride_comb(h, self.lag_h, self.period_s / self.grid_s)
+        # the innovation test: the comb's recent prediction error (RMS, gap old so a fall's own rise does
+        # not raise it before it is judged) sets a floor of comb_innovation_sigmas x RMS under the threshold
+        old = self.res_hist[self.judged % self.res_hist.shape[0]].copy() if self.judged > self.gap else None
+        self.res_hist[self.judged % self.res_hist.shape[0]] = self.residual
+        self.judged += 1
+        if old is not None:
+            self.res_var += self.k_var * (old * old - self.res_var)
+            self.var_weight += self.k_var * (1.0 - self.var_weight)  # the EMA's bias correction (its start at 0)
+        # judged once the gait has shown its period and its prediction error has been measured
+        if not self.judging:
+            return False
+        floor = self.cfg.comb_innovation_sigmas * np.sqrt(self.res_var / max(self.var_weight, 1e-12))
+        fired, best = False, 0.0
+        for name, i, sign in DIRECTIONS:
+            r = sign * float(self.residual[i]) / max(self.thresholds[name], float(floor[i]))
+            best = max(best, r)
+            self.over[name] = self.over[name] + 1 if r > 1.0 else 0
+            if self.over[name] >= self.persist and not fired:
+                fired = True
+                self.fired_axis = name
+        self.score = best
+        return fired
+
+    def update(self, inp: TriggerInputs) -> bool:
+        """One control cycle; True when a fall is detected.
+
+        The cycle's reading joins the current grid interval; when the interval is
+        complete its mean is one grid sample.  An invalid (NaN) reading is left out
+        of the mean: it is no evidence of a fall (the controller counts it).
+        """
+        reading = inp.torso_reading_m if inp.torso_reading_m is not None else inp.position_m
+        heading = inp.walker_heading_rad if inp.walker_heading_rad is not None else inp.heading_rad
+        b = math.floor(float(inp.t_s) / self.grid_s + 1e-9)
+        fired = False
+        if self.bin is not None and b != self.bin and self.acc_n > 0:
+            m = self.acc / self.acc_n
+            fired = self._grid_sample(m[:2], float(m[2]))
+            self.acc[:] = 0.0
+            self.acc_n = 0
+        elif self.bin is not None and b != self.bin:
+            self.fired_axis = ""
+        self.bin = b
+        if not fired:
+            self.fired_axis = ""
+        if np.all(np.isfinite(reading)) and math.isfinite(heading):
+            if self.heading_ref is None:
+                self.heading_ref = heading
+            # unwrap the heading against the last one so the interval's mean is not torn at +-pi
+            hd = self.heading_ref + math.remainder(heading - self.heading_ref, 2.0 * math.pi)
+            self.heading_ref = hd
+            self.acc += (float(reading[0]), float(reading[1]), hd)
+            self.acc_n += 1
+        return fired
