@@ -500,7 +500,7 @@ class TriggerConfig:
         hi=5.0,
     )
     comb_lateral_mps: float = param(
-        0.2,
+        0.15,
         "m/s",
         "stride_comb: lateral velocity change over H beyond the stride prediction (fitted on the tuning population, sim/tune_trigger.py)",
         lo=0.0,
@@ -508,7 +508,7 @@ class TriggerConfig:
         lo_open=True,
     )
     comb_forward_mps: float = param(
-        0.2,
+        0.15,
         "m/s",
         "stride_comb: forward velocity change over H beyond the stride prediction (fitted on the tuning population, sim/tune_trigger.py)",
         lo=0.0,
@@ -516,7 +516,7 @@ class TriggerConfig:
         lo_open=True,
     )
     comb_backward_mps: float = param(
-        0.2,
+        0.15,
         "m/s",
         "stride_comb: backward velocity change over H beyond the stride prediction (fitted on the tuning population, sim/tune_trigger.py)",
         lo=0.0,
