@@ -185,7 +185,12 @@ def tuning_figures(
 # -- the stride-comb trigger (walker_qp/stride_comb.py) -------------------------------------
 
 #: Threshold keys of the stride-comb trigger per direction.
-COMB_KEYS = {"forward": "comb_forward_mps", "backward": "comb_backward_mps", "left": "comb_lateral_mps", "right": "comb_lateral_mps"}
+COMB_KEYS = {
+    "forward": "comb_forward_mps",
+    "backward": "comb_backward_mps",
+    "left": "comb_lateral_mps",
+    "right": "comb_lateral_mps",
+}
 #: Two detections closer than this are one event (a trigger holds the walker for longer).
 EVENT_GAP_S = 2.0
 
@@ -193,41 +198,58 @@ EVENT_GAP_S = 2.0
 def comb_replay(rec: dict[str, Any], cfg: TriggerConfig | None = None) -> dict[str, np.ndarray]:
     """Replay :class:`StrideCombTrigger` (thresholds out of reach) on a recorded input stream.
 
-    Returns the grid times, the residual ``(forward, lateral)`` [m/s] and whether the trigger
-    was judging (period known, warmed up) at each grid sample, and the walking flag there.
+    Returns the grid times, the residual ``(forward, lateral)`` [m/s], its innovation floor, whether
+    the trigger was judging (period known, warmed up) at each grid sample, and the walking flag there.
     """
     from walker_qp.stride_comb import StrideCombTrigger
     from walker_qp.triggers import TriggerInputs
 
     base = cfg or TriggerConfig()
-    tcfg = replace(base, **{k: OUT_OF_REACH_M for k in set(COMB_KEYS.values())})
+    out_of_reach: dict[str, Any] = {k: OUT_OF_REACH_M for k in set(COMB_KEYS.values())}
+    tcfg = replace(base, **out_of_reach)
     trig = StrideCombTrigger(tcfg, rec["dt_s"])
     z2 = np.zeros(2)
-    t_out, r_out, live_out, walk_out = [], [], [], []
+    t_out, r_out, f_out, live_out, walk_out = [], [], [], [], []
     last = -1
     for row, walking in zip(rec["inputs"], rec["walking"], strict=True):
         u = (float(row[6]), float(row[7]), 0.0) if row.shape[0] > 7 else (0.0, 0.0, 0.0)
         trig.update(
             TriggerInputs(
-                row[0], rec["dt_s"], z2, z2, z2, 0.0, 0.0, u,
-                torso_reading_m=row[1:3], walker_heading_rad=float(row[5]), walker_position_m=row[3:5],
+                row[0],
+                rec["dt_s"],
+                z2,
+                z2,
+                z2,
+                0.0,
+                0.0,
+                u,
+                torso_reading_m=row[1:3],
+                walker_heading_rad=float(row[5]),
+                walker_position_m=row[3:5],
             )
         )
         if trig.count != last:  # a new grid sample
             last = trig.count
             t_out.append(row[0])
             r_out.append(trig.residual.copy())
+            f_out.append(trig.floor.copy())
             live_out.append(trig.judging)
             walk_out.append(walking)
-    return {"t": np.array(t_out), "r": np.array(r_out), "live": np.array(live_out), "walking": np.array(walk_out)}
+    return {
+        "t": np.array(t_out),
+        "r": np.array(r_out),
+        "floor": np.array(f_out),
+        "live": np.array(live_out),
+        "walking": np.array(walk_out),
+    }
 
 
 def comb_events(rep: dict[str, np.ndarray], name: str, threshold: float, persist: int, until_s: float) -> list[float]:
     """Detection times of one direction before ``until_s`` (the trigger's own rule: over the threshold
-    for ``persist`` grid samples), events closer than :data:`EVENT_GAP_S` merged."""
+    and the innovation floor for ``persist`` grid samples), events closer than :data:`EVENT_GAP_S` merged."""
     i, sign = {"forward": (0, 1.0), "backward": (0, -1.0), "left": (1, 1.0), "right": (1, -1.0)}[name]
-    over = (sign * rep["r"][:, i] > threshold) & rep["live"]
-    run, out = 0, []
+    over = (sign * rep["r"][:, i] > np.maximum(threshold, rep["floor"][:, i])) & rep["live"]
+    run, out = 0, []  # type: tuple[int, list[float]]
     for t, o in zip(rep["t"], over, strict=True):
         if t >= until_s:
             break

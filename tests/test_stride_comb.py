@@ -18,7 +18,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim.patient import sway_shape
+from sim.evaluation.runner import run_population_trial
+from sim.patient import Fall, Segment, sway_shape
+from sim.scenario import Scenario, shipped
 from walker_qp.config import TriggerConfig
 from walker_qp.stride_comb import StrideCombTrigger, amdf_period, stride_comb
 from walker_qp.triggers import TriggerInputs, make_trigger
@@ -115,7 +117,7 @@ def test_the_detector_runs_on_its_own_grid_at_every_rate():
         traces[rate] = (res, fired)
         assert fired and fired[0][1] == "left"
     t_ref = traces[100.0][1][0][0]
-    for rate, (res, fired) in traces.items():
+    for rate, (_res, fired) in traces.items():
         assert abs(fired[0][0] - t_ref) <= 0.01 + 1e-9, rate
     # the residuals at a common grid time: the readings' mean over an interval differs only by the
     # sampling of the curve within it (the grid residual is a property of time, not of the rate)
@@ -134,3 +136,100 @@ def test_invalid_readings_are_no_evidence():
         if k % 3 == 0:
             inp = replace(inp, torso_reading_m=np.full(2, np.nan))
         assert trig.update(inp) is False
+
+
+# -- closed loop on the simulated patient (issue 11's tests) --------------------------------------
+
+TRIGGER = "stride_comb"
+
+
+def _phase_sweep() -> list[Scenario]:
+    """The shipped five falls, the onset moved through one stride in thirds (15 trials)."""
+    out = []
+    for i in range(1, 6):
+        base = shipped(f"fall_S{i}")
+        assert base.fall is not None
+        for k in range(3):
+            onset = round(base.fall.onset_s + k * base.subject.stride_time_s / 3, 3)
+            out.append(
+                Scenario(f"S{i}_phase{k}", base.subject, base.segments, Fall(onset, base.fall.direction), base.seed,
+                         round(onset + 4.0, 3))
+            )
+    return out
+
+
+def _detected(row: dict) -> bool:
+    """The evaluator's rule: a trigger at or after the onset and before the patient fell."""
+    lat, out_t = row["detection_latency_s"], row["fall_outcome_time_s"]
+    if lat is None:
+        return False
+    return not row["patient_fell"] or row["fall_onset_s"] + lat <= out_t
+
+
+@pytest.fixture(scope="module")
+def sweep_rows() -> list[dict]:
+    return [run_population_trial(sc, TRIGGER, 100.0) for sc in _phase_sweep()]
+
+
+def test_onset_phase_sweep_detections_are_prompt_and_no_trigger_comes_early(sweep_rows):
+    """What the stride comb does on the sweep, asserted: no trigger before any onset, and at least
+    12 of the 15 onsets detected, 8 of them within 0.15 s (the thesis SGC on the same 15 at 100 Hz:
+    9 detected, six trials false-triggered before the onset)."""
+    assert all(r["false_triggers"] == 0 for r in sweep_rows)
+    detected = [r for r in sweep_rows if _detected(r)]
+    assert len(detected) >= 12, [r["scenario"] for r in sweep_rows if not _detected(r)]
+    assert sum(r["detection_latency_s"] <= 0.15 for r in detected) >= 8
+
+
+@pytest.mark.xfail(strict=True, reason="issue 11 target not met: stride_comb misses S2 phase 2, S4 phases 0-1 (12/15)")
+def test_onset_phase_sweep_every_onset_detected(sweep_rows):
+    """Issue 11: every onset of the shipped subjects detected (SGC: 9/15; stride comb: 12/15)."""
+    missed = [r["scenario"] for r in sweep_rows if not _detected(r)]
+    assert missed == []
+
+
+def _side_step_series() -> Scenario:
+    s4 = shipped("fall_S4").subject
+    segs = [Segment("straight", 3.0, s4.speed_mps)]
+    for k in range(4):
+        segs += [Segment("stop", 1.0), Segment("side_step", 3.0, lateral_speed_mps=0.12 if k % 2 == 0 else -0.12)]
+    segs += [Segment("stop", 1.0), Segment("straight", 3.0, s4.speed_mps)]
+    return Scenario("side_step_series", s4, tuple(segs), None, 7, sum(x.duration_s for x in segs) + 1.0)
+
+
+def _one_sided() -> Scenario:
+    sub = replace(shipped("fall_S1").subject, sway_asymmetry=0.5, sway_skew=0.3, sway_amplitude_m=0.05)
+    segs = (Segment("straight", 12.0, sub.speed_mps), Segment("turn", 5.0, 0.8 * sub.speed_mps, 0.4),
+            Segment("straight", 6.0, sub.speed_mps))
+    return Scenario("one_sided", sub, segs, None, 8, 24.0)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 11 target not met: stride_comb fires twice on the side-step series "
+                   "and once on the one-sided gait (the SGC: twice and once)")
+def test_side_step_series_and_one_sided_gait_do_not_trigger():
+    """Issue 11: a side-step series with 1 s pauses and a strongly one-sided gait (asymmetry 0.5,
+    skew 0.3, 5 cm sway, a turn): no trigger."""
+    rows = [run_population_trial(sc, TRIGGER, 100.0) for sc in (_side_step_series(), _one_sided())]
+    assert [r["false_triggers"] for r in rows] == [0, 0]
+
+
+def test_forward_fall_caught():
+    """Issue 11: a forward fall caught -- shipped forward_fall_S1 detected within 0.3 s and the patient
+    caught (the thesis SGC is lateral only: it detects no forward fall and this patient falls)."""
+    r = run_population_trial(shipped("forward_fall_S1"), TRIGGER, 100.0)
+    assert r["false_triggers"] == 0 and _detected(r) and r["detection_latency_s"] <= 0.3, r
+    assert r["patient_caught"], r
+
+
+def test_same_decision_at_100_and_1000_hz():
+    """Issue 11: the same decision at 100 and 1000 Hz on a set of trials (three shipped falls, two
+    seconds after the onset): detected at both rates, no false trigger, trigger times within 0.05 s
+    (the detector's 10 ms grid; the readings' noise, averaged over ten samples at 1000 Hz, differs)."""
+    for name in ("fall_S1", "fall_S3", "fall_S5"):
+        base = shipped(name)
+        assert base.fall is not None
+        sc = Scenario(name, base.subject, base.segments, base.fall, base.seed, round(base.fall.onset_s + 2.0, 3))
+        rows = [run_population_trial(sc, TRIGGER, rate) for rate in (100.0, 1000.0)]
+        assert [r["false_triggers"] for r in rows] == [0, 0], name
+        assert all(_detected(r) for r in rows), name
+        assert abs(rows[0]["triggered_at_s"] - rows[1]["triggered_at_s"]) <= 0.05, name

@@ -477,7 +477,11 @@ class TriggerConfig:
         1.0, "s", "stride_comb: the stride period is the lag that best predicts the last this long", lo=0.1, hi=10.0
     )
     comb_persist_s: float = param(
-        0.05, "s", "stride_comb: a threshold must be exceeded this long (five grid samples: not a noise spike)", lo=0.0, hi=1.0
+        0.05,
+        "s",
+        "stride_comb: a threshold must be exceeded this long (five grid samples: not a noise spike)",
+        lo=0.0,
+        hi=1.0,
     )
     comb_warmup_s: float = param(
         1.0, "s", "stride_comb: no decision in the first second (the filter and the history settle)", lo=0.0, hi=30.0

@@ -118,6 +118,8 @@ class StrideCombTrigger:
     ----------
     residual
         ``(forward, lateral)`` comb residual ``r`` [m/s] at the newest grid sample.
+    floor
+        ``(forward, lateral)`` innovation floor [m/s]: ``comb_innovation_sigmas`` x the residual's RMS.
     period_s
         Current stride period estimate [s].
     fired_axis
@@ -162,6 +164,7 @@ class StrideCombTrigger:
         self.period_s = 2.0 * self.cfg.sgc_step_time_s
         self.period_known = False
         self.residual = np.zeros(2)
+        self.floor = np.zeros(2)  # the innovation floor under the thresholds [m/s]
         self.res_hist = np.zeros((self.gap + 1, 2))  # the residual's last gap + 1 grid samples
         self.judged = 0
         self.var_weight = 0.0
@@ -225,6 +228,7 @@ class StrideCombTrigger:
         if not self.judging:
             return False
         floor = self.cfg.comb_innovation_sigmas * np.sqrt(self.res_var / max(self.var_weight, 1e-12))
+        self.floor = floor
         fired, best = False, 0.0
         for name, i, sign in DIRECTIONS:
             r = sign * float(self.residual[i]) / max(self.thresholds[name], float(floor[i]))
