@@ -286,9 +286,9 @@ class TriggerConfig:
     """Fall triggers: Stable Gait Criterion (7.4) and the safety zone baseline (7.2)."""
 
     kind: str = param(
-        "sgc",
+        "stride_comb",
         "-",
-        "which trigger arms the tunnel: sgc = the thesis section 7.4 (default: measured better than xcom on the validation sample, docs/fall-prevention.md)",
+        "which trigger arms the tunnel: stride_comb (default: caught more validation falls than sgc with fewer false triggers, docs/fall-prevention.md); sgc = the thesis section 7.4 exactly",
         choices=("stride_comb", "xcom", "sgc", "safety_zone", "none"),
     )
     sgc_delta_m2_s2: float = param(0.01, "m^2/s^2", "delta of eq 7.23", lo=0.0, hi=10.0, lo_open=True)

@@ -42,7 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="simulated duration [s] (default: the scenario's)")
     p.add_argument("--rate-hz", type=float, help="control rate, 100-1000 Hz (default: config, 200 Hz)")
     p.add_argument("--solver", help="QP backend (default: config qp.solver)")
-    p.add_argument("--trigger", choices=("sgc", "safety_zone", "none"), help="fall trigger (default: config)")
+    p.add_argument(
+        "--trigger",
+        choices=("stride_comb", "xcom", "sgc", "safety_zone", "none"),
+        help="fall trigger (default: config)",
+    )
     p.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     p.add_argument("--realtime", action="store_true", help="pace the loop at the control rate (wall clock)")
     p.add_argument(
