@@ -39,7 +39,7 @@ rates) differs.  The velocity filter is critically damped, discretised exactly
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -79,24 +79,28 @@ def stride_comb(v: Array, lag_h: int, lag_t: float) -> Array:
     return (v[n] - v[n - lag_h]) - (at(lag_t) - at(lag_t + lag_h))
 
 
-def amdf_period(lateral: Array, lo: int, hi: int, window: int) -> float | None:
+def amdf_period(lateral: Array, lo: int, hi: int, window: int, work: Array | None = None) -> float | None:
     """Stride period [samples]: the lag in ``[lo, hi]`` minimising the mean squared difference
     ``(x(s) - x(s - L))^2`` over the newest ``window`` samples of ``lateral``.
 
     The first local minimum within 20 % of the global one wins (a multiple of the
     period is as good a predictor; the period itself is the shortest); refined by
     a parabola through the three neighbouring lags.  None without enough history
-    or without any sway (flat).
+    or without any sway (flat).  ``work`` (``hi - lo + 1 + window`` floats) makes it
+    allocation-free: one lag at a time into a preallocated buffer, so the control loop's
+    peak memory stays a few kB (a vectorised pass over all lags held ~0.4 MB).
     """
     n = lateral.shape[0]
     hi = min(hi, n - window - 1)  # a short history searches the lags it holds
     if hi < lo + 2:
         return None
     x = lateral[n - window :]
-    # row j: the window lagged by hi - j samples (lags hi .. lo), one vectorised pass
-    past = np.lib.stride_tricks.sliding_window_view(lateral[n - window - hi : n - lo], window)
-    d = past - x
-    e = np.einsum("ij,ij->i", d, d)[::-1]  # lags lo .. hi
+    if work is None:
+        work = np.empty(hi - lo + 1 + window)
+    e, d = work[: hi - lo + 1], work[hi - lo + 1 : hi - lo + 1 + window]
+    for j, ell in enumerate(range(lo, hi + 1)):
+        np.subtract(x, lateral[n - window - ell : n - ell], out=d)
+        e[j] = float(np.dot(d, d))
     best = float(e.min())
     if best <= 0.0 or float(e.max()) <= 1.2 * best:
         return None
@@ -109,6 +113,20 @@ def amdf_period(lateral: Array, lo: int, hi: int, window: int) -> float | None:
         if den > 0.0:
             lag += 0.5 * (e[k - 1] - e[k + 1]) / den
     return lag
+
+
+class _Slot:
+    """A scalar attribute kept in a preallocated numpy array: updating it every cycle leaves no new
+    object behind (the control loop's no-growth rule, ``tests/test_hot_path.py``)."""
+
+    def __init__(self, store: str, index: int, kind: type) -> None:
+        self.store, self.index, self.kind = store, index, kind
+
+    def __get__(self, obj: object, owner: type | None = None) -> Any:
+        return self.kind(getattr(obj, self.store)[self.index])
+
+    def __set__(self, obj: object, value: float) -> None:
+        getattr(obj, self.store)[self.index] = value
 
 
 class StrideCombTrigger:
@@ -127,6 +145,12 @@ class StrideCombTrigger:
     """
 
     name = "stride_comb"
+    count = _Slot("_ints", 0, int)  # grid samples seen
+    judged = _Slot("_ints", 1, int)  # residuals computed
+    bin = _Slot("_ints", 2, int)  # the current grid interval's index (-1: none yet)
+    period_s = _Slot("_floats", 0, float)
+    var_weight = _Slot("_floats", 1, float)
+    score = _Slot("_floats", 2, float)
 
     def __init__(self, cfg: TriggerConfig, dt_s: float | None = None) -> None:
         self.cfg = cfg
@@ -140,6 +164,7 @@ class StrideCombTrigger:
         self.hi = max(self.lo + 2, round(cfg.comb_stride_max_s / g))
         self.window = max(2, round(cfg.comb_period_window_s / g))
         self.n_hist = self.window + self.hi + self.lag_h + 4
+        self.work = np.empty(self.hi - self.lo + 1 + self.window)  # amdf_period's buffers
         self.every = max(1, round(PERIOD_UPDATE_S / g))
         self.persist = max(1, round(cfg.comb_persist_s / g))
         self.gap = max(1, round(cfg.comb_innovation_gap_s / g))
@@ -154,12 +179,15 @@ class StrideCombTrigger:
 
     def reset(self) -> None:
         """Forget every filter state and the history (the period restarts from its prior)."""
-        self.bin: int | None = None
+        self._ints = np.zeros(3, dtype=np.int64)
+        self._floats = np.zeros(3)
+        self.bin = -1
         self.acc = np.zeros(3)  # sum of (x, y, heading) over the current grid interval
         self.acc_n = 0
         self.state = np.zeros((2, 2))  # (x, y) rows: filtered position, velocity
         self.u_prev: Array | None = None
         self.hist = np.zeros((self.n_hist, 2))
+        self.lateral = np.zeros(self.n_hist)
         self.count = 0
         self.period_s = 2.0 * self.cfg.sgc_step_time_s
         self.period_known = False
@@ -196,7 +224,7 @@ class StrideCombTrigger:
             self.u_prev = z.copy()
         self.state = self.ad @ self.state.T
         self.state = self.state.T + np.outer(self.u_prev, self.b0) + np.outer(z, self.b1)
-        self.u_prev = z.copy()
+        self.u_prev[:] = z
         vx, vy = self.state[:, 1]
         c, s = math.cos(heading), math.sin(heading)
         row = (c * vx + s * vy, -s * vx + c * vy)
@@ -207,15 +235,16 @@ class StrideCombTrigger:
             self.hist[-1] = row
         self.count += 1
         h = self.hist[: min(self.count, self.n_hist)]
+        self.lateral[: h.shape[0]] = h[:, 1]  # contiguous, for the period search
         if self.count % self.every == 0:
-            lag = amdf_period(h[:, 1], self.lo, self.hi, self.window)
+            lag = amdf_period(self.lateral[: h.shape[0]], self.lo, self.hi, self.window, self.work)
             if lag is not None:
                 self.period_s = lag * self.grid_s
                 self.period_known = True
         if h.shape[0] < self.period_s / self.grid_s + self.lag_h + 2:
-            self.residual = np.zeros(2)
+            self.residual[:] = 0.0
             return False
-        self.residual = stride_comb(h, self.lag_h, self.period_s / self.grid_s)
+        self.residual[:] = stride_comb(h, self.lag_h, self.period_s / self.grid_s)  # in place: no new objects
         # the innovation test: the comb's recent prediction error (RMS, gap old so a fall's own rise does
         # not raise it before it is judged) sets a floor of comb_innovation_sigmas x RMS under the threshold
         old = self.res_hist[self.judged % self.res_hist.shape[0]].copy() if self.judged > self.gap else None
@@ -227,8 +256,9 @@ class StrideCombTrigger:
         # judged once the gait has shown its period and its prediction error has been measured
         if not self.judging:
             return False
-        floor = self.cfg.comb_innovation_sigmas * np.sqrt(self.res_var / max(self.var_weight, 1e-12))
-        self.floor = floor
+        floor = self.floor
+        np.sqrt(self.res_var / max(self.var_weight, 1e-12), out=floor)
+        floor *= self.cfg.comb_innovation_sigmas
         fired, best = False, 0.0
         for name, i, sign in DIRECTIONS:
             r = sign * float(self.residual[i]) / max(self.thresholds[name], float(floor[i]))
@@ -251,12 +281,12 @@ class StrideCombTrigger:
         heading = inp.walker_heading_rad if inp.walker_heading_rad is not None else inp.heading_rad
         b = math.floor(float(inp.t_s) / self.grid_s + 1e-9)
         fired = False
-        if self.bin is not None and b != self.bin and self.acc_n > 0:
+        if self.bin >= 0 and b != self.bin and self.acc_n > 0:
             m = self.acc / self.acc_n
             fired = self._grid_sample(m[:2], float(m[2]))
             self.acc[:] = 0.0
             self.acc_n = 0
-        elif self.bin is not None and b != self.bin:
+        elif self.bin >= 0 and b != self.bin:
             self.fired_axis = ""
         self.bin = b
         if not fired:
