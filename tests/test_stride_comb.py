@@ -230,7 +230,7 @@ def test_same_decision_at_100_and_1000_hz():
     """Issue 11: the same decision at 100 and 1000 Hz on a set of trials (two shipped falls, to one
     second after the onset): detected at both rates, no false trigger, trigger times within 0.05 s
     (the detector's 10 ms grid; the readings' noise, averaged over ten samples at 1000 Hz, differs).
-    On validation seed 9001 the decisions of 100 and 200 Hz agreed in 35 of 39 trials
+    On validation seed 9001 the decisions of 100 and 200 Hz agreed in 101 of 113 trials
     (docs/fall-prevention.md): the issue's >= 99 % is not met."""
     for name in ("fall_S1", "fall_S5"):
         base = shipped(name)
