@@ -1,0 +1,242 @@
+"""The stride-comb fall trigger (walker_qp/stride_comb.py, issue 11): its filter on synthetic gait,
+then the issue's closed-loop tests on the simulated patient.
+
+Closed-loop tests (issue 11) and what the thesis SGC (``trigger.kind = "sgc"``) did on the same
+trials at 100 Hz when they were written:
+
+* onset-phase sweep on the shipped five subjects, three phases of a stride each: the SGC detects
+  9 of 15 and false-triggers before the onset in 6 (S3, S5); the stride comb detects 12 of 15 with
+  no early trigger -- "every onset detected" is not met by either (strict xfail below);
+* a side-step series with 1 s pauses and a strongly one-sided gait: the SGC fires 2 and 1 times,
+  the stride comb 2 and 1 times -- not met by either (strict xfail below);
+* the same decision at 100 and 1000 Hz on a set of trials: met on the shipped falls used here;
+* a forward fall caught: the SGC is lateral only and detects no forward fall (0 of the five shipped
+  ones, docs/fall-prevention.md); the stride comb detects forward_fall_S1 within 0.3 s and the
+  patient is caught.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sim.evaluation.runner import run_population_trial
+from sim.patient import Fall, Segment, sway_shape
+from sim.scenario import Scenario, shipped
+from walker_qp.config import TriggerConfig
+from walker_qp.stride_comb import StrideCombTrigger, amdf_period, stride_comb
+from walker_qp.triggers import TriggerInputs, make_trigger
+
+CFG = TriggerConfig(kind="stride_comb")
+
+
+def synthetic_gait(
+    rate_hz: float,
+    duration_s: float,
+    stride_s: float = 1.1,
+    amp_m: float = 0.05,
+    skew: float = 0.3,
+    asym: float = 0.5,
+    speed_mps: float = 0.6,
+    step_at_s: float | None = None,
+    step_mps: float = 0.0,
+) -> list[TriggerInputs]:
+    """Walking straight along x with a skewed, one-sided sway, and optionally a lateral velocity step."""
+    dt = 1.0 / rate_hz
+    out = []
+    z2 = np.zeros(2)
+    for k in range(1, round(duration_s * rate_hz) + 1):
+        t = k * dt
+        ramp = 1.0 - math.exp(-t / 0.6)  # a smooth start from standing, like the patient model's
+        x = speed_mps * (t - 0.6 * ramp) + ramp * 0.006 * math.sin(4 * math.pi * t / stride_s)  # surge: 2/stride
+        y = ramp * amp_m * sway_shape((t / stride_s) % 1.0, skew, asym)
+        if step_at_s is not None and t > step_at_s:
+            y += step_mps * (t - step_at_s)
+        out.append(
+            TriggerInputs(t, dt, z2, z2, z2, 0.0, 0.0, torso_reading_m=np.array([x, y]),
+                          walker_heading_rad=0.0, walker_position_m=np.array([x - 0.2, 0.0]))
+        )
+    return out
+
+
+def run(trig: StrideCombTrigger, inputs: list[TriggerInputs]) -> tuple[np.ndarray, list[tuple[float, str]]]:
+    """Feed ``inputs``; the grid residuals ``(t, r_fwd, r_lat, judging)`` and the detections."""
+    rows, fired, last = [], [], -1
+    for inp in inputs:
+        if trig.update(inp):
+            fired.append((inp.t_s, trig.fired_axis))
+        if trig.count != last:
+            last = trig.count
+            rows.append((inp.t_s, *trig.residual, float(trig.judging)))
+    return np.array(rows), fired
+
+
+def test_make_trigger_builds_the_stride_comb():
+    assert isinstance(make_trigger(CFG, 0.005), StrideCombTrigger)
+
+
+def test_comb_is_zero_on_a_stride_periodic_signal_and_the_step_on_a_step():
+    """The comb of eq ``[v(t)-v(t-H)] - [v(t-T)-v(t-T-H)]``: 0 for a period-T signal of any shape,
+    the full step for a velocity step newer than H."""
+    n, T, H = 400, 87, 15
+    k = np.arange(n)
+    v = np.stack([np.sin(2 * np.pi * k / T) ** 3, np.cos(2 * np.pi * k / T) + 0.3 * np.sin(4 * np.pi * k / T)], 1)
+    assert np.abs(stride_comb(v, H, float(T))).max() < 1e-12
+    v2 = v.copy()
+    v2[-5:, 1] += 0.2
+    assert stride_comb(v2, H, float(T))[1] == pytest.approx(0.2, abs=1e-12)
+
+
+def test_amdf_finds_the_stride_of_a_skewed_one_sided_sway():
+    """The period is the lag at which the sway best predicts itself: within 1 % for skewed,
+    hemiparetic-asymmetric sway shapes (one max and one min per stride, section 7.4)."""
+    g = 0.01
+    for stride, skew, asym in ((0.95, 0.0, 0.0), (1.37, 0.3, 0.5), (2.0, 0.25, -0.5)):
+        t = np.arange(600) * g
+        vy = np.gradient(np.array([sway_shape((s / stride) % 1.0, skew, asym) for s in t]), g)
+        lag = amdf_period(vy, 60, 220, 100)
+        assert lag is not None and lag * g == pytest.approx(stride, rel=0.01)
+    assert amdf_period(np.zeros(600), 60, 220, 100) is None  # standing: no stride to find
+
+
+def test_steady_skewed_gait_stays_quiet_and_a_velocity_step_fires_at_once():
+    """Strongly one-sided, skewed sway of 5 cm at 0.6 m/s: the residual stays below 5 mm/s once
+    judging; a 0.3 m/s lateral velocity step (a stumble) fires "left" within 0.2 s."""
+    res, fired = run(StrideCombTrigger(CFG, 0.005), synthetic_gait(200.0, 12.0))
+    assert fired == []  # the start from standing included
+    steady = (res[:, 3] > 0) & (res[:, 0] > 5.0)
+    assert steady.any() and np.abs(res[steady, 1:3]).max() < 0.005
+    _, fired = run(StrideCombTrigger(CFG, 0.005), synthetic_gait(200.0, 12.0, step_at_s=9.0, step_mps=0.3))
+    assert fired and fired[0][1] == "left" and 9.0 < fired[0][0] <= 9.2
+
+
+def test_the_detector_runs_on_its_own_grid_at_every_rate():
+    """100, 200, 500 and 1000 Hz: the same grid samples and residuals to 0.01 m/s, the same decision
+    at the same grid time (the detector averages each 10 ms interval, then filters on that grid)."""
+    traces = {}
+    for rate in (100.0, 200.0, 500.0, 1000.0):
+        res, fired = run(StrideCombTrigger(CFG, 1.0 / rate), synthetic_gait(rate, 10.0, step_at_s=8.0, step_mps=0.3))
+        traces[rate] = (res, fired)
+        assert fired and fired[0][1] == "left"
+    t_ref = traces[100.0][1][0][0]
+    for rate, (_res, fired) in traces.items():
+        assert abs(fired[0][0] - t_ref) <= 0.01 + 1e-9, rate
+    # the residuals at a common grid time: the readings' mean over an interval differs only by the
+    # sampling of the curve within it (the grid residual is a property of time, not of the rate)
+    a, b = traces[200.0][0], traces[1000.0][0]
+    common = np.intersect1d(np.round(a[:, 0], 6), np.round(b[:, 0], 6))
+    ia = np.isin(np.round(a[:, 0], 6), common)
+    ib = np.isin(np.round(b[:, 0], 6), common)
+    assert np.abs(a[ia, 1:3] - b[ib, 1:3]).max() < 0.01  # 7 % of the 0.15 m/s thresholds, at the step
+
+
+def test_invalid_readings_are_no_evidence():
+    """NaN readings (force invalid) are left out of the grid mean: no trigger, no crash."""
+    trig = StrideCombTrigger(CFG, 0.005)
+    inputs = synthetic_gait(200.0, 8.0)
+    for k, inp in enumerate(inputs):
+        if k % 3 == 0:
+            inp = replace(inp, torso_reading_m=np.full(2, np.nan))
+        assert trig.update(inp) is False
+
+
+# -- closed loop on the simulated patient (issue 11's tests) --------------------------------------
+
+TRIGGER = "stride_comb"
+
+
+def _phase_sweep() -> list[Scenario]:
+    """The shipped five falls, the onset moved through one stride in thirds (15 trials)."""
+    out = []
+    for i in range(1, 6):
+        base = shipped(f"fall_S{i}")
+        assert base.fall is not None
+        for k in range(3):
+            onset = round(base.fall.onset_s + k * base.subject.stride_time_s / 3, 3)
+            out.append(
+                Scenario(f"S{i}_phase{k}", base.subject, base.segments, Fall(onset, base.fall.direction), base.seed,
+                         round(onset + 2.0, 3))  # detection is decided within 2 s of the onset
+            )
+    return out
+
+
+def _detected(row: dict) -> bool:
+    """The evaluator's rule: a trigger at or after the onset and before the patient fell."""
+    lat, out_t = row["detection_latency_s"], row["fall_outcome_time_s"]
+    if lat is None:
+        return False
+    return not row["patient_fell"] or row["fall_onset_s"] + lat <= out_t
+
+
+@pytest.fixture(scope="module")
+def sweep_rows() -> list[dict]:
+    return [run_population_trial(sc, TRIGGER, 100.0) for sc in _phase_sweep()]
+
+
+def test_onset_phase_sweep_detections_are_prompt_and_no_trigger_comes_early(sweep_rows):
+    """What the stride comb does on the sweep, asserted: no trigger before any onset, and at least
+    12 of the 15 onsets detected, 8 of them within 0.15 s (the thesis SGC on the same 15 at 100 Hz:
+    9 detected, six trials false-triggered before the onset)."""
+    assert all(r["false_triggers"] == 0 for r in sweep_rows)
+    detected = [r for r in sweep_rows if _detected(r)]
+    assert len(detected) >= 12, [r["scenario"] for r in sweep_rows if not _detected(r)]
+    assert sum(r["detection_latency_s"] <= 0.15 for r in detected) >= 8
+
+
+@pytest.mark.xfail(strict=True, reason="issue 11 target not met: stride_comb misses S2 phase 2, S4 phases 0-1 (12/15)")
+def test_onset_phase_sweep_every_onset_detected(sweep_rows):
+    """Issue 11: every onset of the shipped subjects detected (SGC: 9/15; stride comb: 12/15)."""
+    missed = [r["scenario"] for r in sweep_rows if not _detected(r)]
+    assert missed == []
+
+
+def _side_step_series() -> Scenario:
+    s4 = shipped("fall_S4").subject
+    segs = [Segment("straight", 3.0, s4.speed_mps)]
+    for k in range(4):
+        segs += [Segment("stop", 1.0), Segment("side_step", 3.0, lateral_speed_mps=0.12 if k % 2 == 0 else -0.12)]
+    segs += [Segment("stop", 1.0), Segment("straight", 3.0, s4.speed_mps)]
+    return Scenario("side_step_series", s4, tuple(segs), None, 7, sum(x.duration_s for x in segs) + 1.0)
+
+
+def _one_sided() -> Scenario:
+    sub = replace(shipped("fall_S1").subject, sway_asymmetry=0.5, sway_skew=0.3, sway_amplitude_m=0.05)
+    segs = (Segment("straight", 12.0, sub.speed_mps), Segment("turn", 5.0, 0.8 * sub.speed_mps, 0.4),
+            Segment("straight", 6.0, sub.speed_mps))
+    return Scenario("one_sided", sub, segs, None, 8, 24.0)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 11 target not met: stride_comb fires twice on the side-step series "
+                   "and once on the one-sided gait (the SGC: twice and once)")
+def test_side_step_series_and_one_sided_gait_do_not_trigger():
+    """Issue 11: a side-step series with 1 s pauses and a strongly one-sided gait (asymmetry 0.5,
+    skew 0.3, 5 cm sway, a turn): no trigger."""
+    rows = [run_population_trial(sc, TRIGGER, 100.0) for sc in (_side_step_series(), _one_sided())]
+    assert [r["false_triggers"] for r in rows] == [0, 0]
+
+
+def test_forward_fall_caught():
+    """Issue 11: a forward fall caught -- shipped forward_fall_S1 detected within 0.3 s and the patient
+    caught (the thesis SGC is lateral only: it detects no forward fall)."""
+    r = run_population_trial(shipped("forward_fall_S1"), TRIGGER, 100.0)
+    assert r["false_triggers"] == 0 and _detected(r) and r["detection_latency_s"] <= 0.3, r
+    assert r["patient_caught"], r
+
+
+def test_same_decision_at_100_and_1000_hz():
+    """Issue 11: the same decision at 100 and 1000 Hz on a set of trials (two shipped falls, to one
+    second after the onset): detected at both rates, no false trigger, trigger times within 0.05 s
+    (the detector's 10 ms grid; the readings' noise, averaged over ten samples at 1000 Hz, differs).
+    On validation seed 9001 the decisions of 100 and 200 Hz agreed in 101 of 113 trials
+    (docs/fall-prevention.md): the issue's >= 99 % is not met."""
+    for name in ("fall_S1", "fall_S5"):
+        base = shipped(name)
+        assert base.fall is not None
+        sc = Scenario(name, base.subject, base.segments, base.fall, base.seed, round(base.fall.onset_s + 1.0, 3))
+        rows = [run_population_trial(sc, TRIGGER, rate) for rate in (100.0, 1000.0)]
+        assert [r["false_triggers"] for r in rows] == [0, 0], name
+        assert all(_detected(r) for r in rows), name
+        assert abs(rows[0]["triggered_at_s"] - rows[1]["triggered_at_s"]) <= 0.05, name
