@@ -8,7 +8,8 @@ Registry names: ``daqp`` (the real-time default, chosen by measurement: see
 ``python -m solvers.bench`` and docs/qp-and-solvers.md), ``osqp``, ``cvxpy`` (generic
 re-solve; registered lazily, so ``import solvers`` does not import cvxpy), ``qpsolvers`` (any qpsolvers solver:
 ``get_backend("qpsolvers", solver="clarabel")``) and one ``qpsolvers:<name>``
-entry per qpsolvers solver installed here.
+entry per qpsolvers solver installed here (registered on first use or :func:`available`, so
+``import solvers`` imports neither cvxpy nor qpsolvers).
 """
 
 from __future__ import annotations
@@ -52,19 +53,37 @@ if importlib.util.find_spec("cvxpy") is not None:
 else:  # pragma: no cover - depends on the machine
     _IMPORT_ERRORS["cvxpy"] = "No module named 'cvxpy'"
 
-try:
-    from solvers import qpsolvers_backend as _qps
+#: qpsolvers registers itself on first use too (its import, with scipy.sparse and every solver
+#: it finds, is about a third of the run's start-up): ``qpsolvers`` and ``qpsolvers:<name>`` are
+#: resolved by :func:`backend_class` and listed by :func:`available`, which import it then.
+_qps: Any = None
+if importlib.util.find_spec("qpsolvers") is not None:
+    LAZY["qpsolvers"] = "solvers.qpsolvers_backend"
+else:  # pragma: no cover
+    _IMPORT_ERRORS["qpsolvers"] = "No module named 'qpsolvers'"
 
-    BACKENDS["qpsolvers"] = _qps.QpsolversBackend
-    for _name in _qps.installed():
-        BACKENDS[f"qpsolvers:{_name}"] = _qps.backend_class(_name)
-except ImportError as e:  # pragma: no cover
-    _qps = None  # type: ignore[assignment]
-    _IMPORT_ERRORS["qpsolvers"] = str(e)
+
+def _load_qpsolvers() -> None:
+    """Import the qpsolvers backend once and register it with every solver it finds."""
+    global _qps
+    if "qpsolvers" not in LAZY:
+        return
+    LAZY.pop("qpsolvers")
+    try:
+        from solvers import qpsolvers_backend as module
+    except ImportError as e:  # pragma: no cover
+        _IMPORT_ERRORS["qpsolvers"] = str(e)
+        return
+    _qps = module
+    BACKENDS["qpsolvers"] = module.QpsolversBackend
+    for name in module.installed():
+        BACKENDS[f"qpsolvers:{name}"] = module.backend_class(name)
 
 
 def available() -> list[str]:
-    """Names of the backends whose import works on this machine (lazy ones included, not imported)."""
+    """Names of the backends whose import works on this machine (cvxpy listed, not imported; qpsolvers
+    imported to list its solvers)."""
+    _load_qpsolvers()
     return sorted({*BACKENDS, *LAZY})
 
 
@@ -76,6 +95,8 @@ def backend_class(name: str) -> type[Backend]:
     solvers.base.SolverNotAvailableError
         If ``name`` is unknown or its package is not installed.
     """
+    if name not in BACKENDS and name.partition(":")[0] == "qpsolvers":
+        _load_qpsolvers()
     if name not in BACKENDS and name in LAZY:
         try:
             module = importlib.import_module(LAZY[name])

@@ -33,6 +33,7 @@ from walker_qp.analysis.stability import (
     in_intervals,
     is_routh_stable,
     margins,
+    margins_poly,
     open_loop,
     routh_conditions,
     stable_b_intervals,
@@ -278,6 +279,35 @@ def test_the_published_margins_fit_the_rounded_zeta_better_than_the_unrounded_on
     raw = margins(LoopParams(K, sysid.zeta_from_overshoot(0.57), WN, 60.0, 60.0))  # GM 17.89 dB
     assert abs(rounded.gain_margin_db - 18.1) < abs(raw.gain_margin_db - 18.1)
     assert abs(raw.gain_margin_db - 18.1) > 0.15
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.floats(10.0, 1e4),
+    st.floats(0.02, 2.0),
+    st.floats(1.0, 50.0),
+    st.floats(0.1, 500.0),
+    st.floats(0.5, 2000.0),
+)
+def test_numpy_margins_of_the_start_up_check_equal_python_controls(
+    k: float, zeta: float, wn: float, j: float, b: float
+) -> None:
+    # the start-up check reads margins_poly (no python-control import); it must be the same numbers
+    p = LoopParams(k, zeta, wn, j, b)
+    ref, got = margins(p), margins_poly(p)
+    for f in ("gain_margin_db", "phase_margin_deg", "gain_crossover_rad_s", "phase_crossover_rad_s"):
+        a, c = getattr(ref, f), getattr(got, f)
+        assert (math.isnan(a) and math.isnan(c)) or c == pytest.approx(a, rel=1e-12, abs=1e-12), f
+
+
+def test_the_run_time_check_does_not_import_python_control() -> None:
+    code = (
+        "import sys; from walker_qp.analysis.stability import check_admittance; "
+        "from walker_qp.config import WalkerConfig; check_admittance(WalkerConfig()); "
+        "print('control' in sys.modules, 'matplotlib' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=os.environ)
+    assert out.stdout.split() == ["False", "False"]
 
 
 # --------------------------------------------------------------------------- run-time config check

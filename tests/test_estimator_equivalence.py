@@ -114,3 +114,16 @@ def test_controller_with_bank_commands_what_filterpy_controller_commands() -> No
         meas = be.step(a)
     assert tunnel > 0
     assert worst <= 1e-9
+
+
+@pytest.mark.parametrize("dt", [0.001, 0.0025, 0.005, 0.01])
+def test_torso_noise_is_filterpys_white_jerk_q_bit_for_bit(dt: float) -> None:
+    # written out so start-up does not import filterpy (issue #13); it must stay filterpy's matrix
+    from filterpy.common import Q_discrete_white_noise
+
+    cfg = EstimatorConfig()
+    q, r = torso_noise(cfg, dt)
+    ref = Q_discrete_white_noise(dim=3, dt=dt, var=cfg.torso_jerk_std**2)
+    assert q.dtype == ref.dtype and q.shape == (3, 3)
+    assert np.array_equal(q, ref)
+    assert r == cfg.torso_measurement_std_m**2

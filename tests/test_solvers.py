@@ -132,8 +132,9 @@ def test_exact_backends_are_exact(instances: list[tuple[Any, ...]]) -> None:
 def test_registry_lists_every_installed_qpsolvers_backend() -> None:
     import qpsolvers
 
+    listed = solvers.available()  # registers qpsolvers' solvers (lazily: not at import solvers)
     for name in qpsolvers.available_solvers:
-        assert f"qpsolvers:{name}" in solvers.BACKENDS
+        assert f"qpsolvers:{name}" in listed and f"qpsolvers:{name}" in solvers.BACKENDS
     b = solvers.get_backend("qpsolvers", solver="clarabel")
     assert b.name == "qpsolvers:clarabel"
     assert solvers.get_backend("qpsolvers").name.startswith("qpsolvers:")  # a preferred default
@@ -394,6 +395,10 @@ def test_bench_json_smoke(capsys: pytest.CaptureFixture[str]) -> None:
     ("import walker_qp.controller, walker_qp.safety_filter, walker_qp.run", ("cvxpy", "sim", "hw")),
     ("import sys; sys.argv = ['walker_qp.run', '--help']\nimport runpy\ntry:\n"
      "    runpy.run_module('walker_qp.run', run_name='__main__')\nexcept SystemExit:\n    pass", ("cvxpy",)),
+    # the run's start-up path (issue #13): config, the ch. 5 check, the controller with its solvers
+    ("from walker_qp.config import load_config\nfrom walker_qp.controller import Controller\n"
+     "from walker_qp.run import check_stability\ncfg = load_config()\ncheck_stability(cfg)\nController(cfg)",
+     ("cvxpy", "qpsolvers", "filterpy", "control", "matplotlib", "scipy.stats")),
 ])
 def test_imports_stay_in_their_room(code: str, banned: tuple[str, ...]) -> None:
     """solvers needs numpy and solver libraries only; nothing real-time imports cvxpy (lazy registration)."""

@@ -17,14 +17,17 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from walker_qp.config import EstimatorConfig
 from walker_qp.kinematics import CasterFrame, Kinematics
+
+if TYPE_CHECKING:  # filterpy is imported where a filterpy filter is built: its package pulls in
+    # scipy.stats (about 0.4 s of the run's start-up) and the hot path never needs it
+    from filterpy.kalman import KalmanFilter
 
 Array = NDArray[np.float64]
 
@@ -51,10 +54,14 @@ def torso_noise(cfg: EstimatorConfig, dt_s: float) -> tuple[Array, float]:
     The thesis's ``Q_d = 0.1 I`` puts most of the uncertainty on the position
     itself, so velocity and acceleration lag by seconds; the SGC needs the
     torso's acceleration within a fraction of a step, so the torso filter uses
-    the jerk-driven model (``filterpy.common.Q_discrete_white_noise``).
+    the jerk-driven model: filterpy's ``Q_discrete_white_noise(dim=3, dt, var)``
+    (Bar-Shalom p. 274), written out with filterpy's own expressions so start-up
+    does not import filterpy; ``tests/test_estimator_equivalence.py`` checks the
+    two are the same bits.
     """
-    q = Q_discrete_white_noise(dim=3, dt=dt_s, var=cfg.torso_jerk_std**2)
-    return q, cfg.torso_measurement_std_m**2
+    dt = dt_s
+    q = [[0.25 * dt**4, 0.5 * dt**3, 0.5 * dt**2], [0.5 * dt**3, dt**2, dt], [0.5 * dt**2, dt, 1]]
+    return np.array(q, dtype=float) * cfg.torso_jerk_std**2, cfg.torso_measurement_std_m**2
 
 
 def make_axis_filter(
@@ -68,6 +75,8 @@ def make_axis_filter(
     (eq 6.7) unless ``h`` says otherwise; noise ``(Q_d, R_d)`` defaults to the
     thesis's (eqs 6.6-6.7).
     """
+    from filterpy.kalman import KalmanFilter  # the reference filter only (see the module docstring)
+
     q, r = thesis_noise(cfg) if noise is None else noise
     kf = KalmanFilter(dim_x=3, dim_z=1)
     kf.F, _ = triple_integrator(dt_s)

@@ -10,7 +10,10 @@ position).  Its open loop is eq 5.7 and its characteristic polynomial eq 5.9::
 What is ours here is the Routh-Hurwitz algebra: the thesis's J-independent
 bound (eq 5.23) and the exact stable set of ``b`` for a given ``J``, obtained
 from the Hurwitz condition ``Delta_2 > 0`` (eq 5.11), which is a cubic in
-``b``.  Margins, crossovers and poles come from python-control.
+``b``.  Margins, crossovers and poles come from python-control; the run's start-up check
+(:func:`check_admittance`) reads the margins from :func:`margins_poly`, the same polynomial
+crossing method in numpy alone (python-control's import pulls in matplotlib and costs about
+half a second of start-up; ``tests/test_analysis.py`` checks the two agree).
 """
 
 from __future__ import annotations
@@ -19,12 +22,15 @@ import itertools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
 
 from walker_qp.config import WalkerConfig
 from walker_qp.errors import ConfigError
+
+if TYPE_CHECKING:
+    import control
 
 Interval = tuple[float, float]
 
@@ -83,6 +89,8 @@ def characteristic_poly(p: LoopParams) -> np.ndarray:
 
 def open_loop(p: LoopParams) -> control.TransferFunction:
     """Open loop ``G(s)`` of eq 5.7 (from walker position to the force it causes)."""
+    import control  # analysis only: not on the run's start-up path
+
     return control.tf([p.stiffness_n_m * p.wn_rad_s**2], open_loop_den(p))
 
 
@@ -92,6 +100,8 @@ def closed_loop(p: LoopParams) -> control.TransferFunction:
     Written out as eq 5.8 prints it (numerator ``K wn^2`` over eq 5.9), so the
     coefficients keep the thesis's scaling; it equals ``control.feedback(G, 1)``.
     """
+    import control
+
     return control.tf([p.stiffness_n_m * p.wn_rad_s**2], characteristic_poly(p))
 
 
@@ -273,7 +283,9 @@ class Margins:
 
 
 def margins(p: LoopParams) -> Margins:
-    """Gain and phase margins of eq 5.7 with their crossover frequencies."""
+    """Gain and phase margins of eq 5.7 with their crossover frequencies (python-control)."""
+    import control
+
     gm, pm, _sm, wpc, wgc, _wms = control.stability_margins(open_loop(p))
     gm_db = 20 * math.log10(gm) if math.isfinite(gm) and gm > 0 else math.inf
     return Margins(
@@ -284,8 +296,62 @@ def margins(p: LoopParams) -> Margins:
     )
 
 
+def _real_positive_roots(coeffs: np.ndarray) -> np.ndarray:
+    """Real roots ``w >= 0`` of a real polynomial (highest power first), as python-control keeps them."""
+    r = np.roots(coeffs)
+    r = np.real(r[np.isreal(r)])
+    return r[r >= 0.0]
+
+
+def margins_poly(p: LoopParams) -> Margins:
+    """Gain and phase margins of eq 5.7 in numpy alone: the polynomial crossing method.
+
+    With ``s = jw``, ``G = n / d``: the phase crosses -180 deg where ``Im G(jw) = 0`` with
+    ``G(jw) <= 0`` (real roots of ``Im(n) Re(d) - Re(n) Im(d)``), the gain crosses 0 dB
+    where ``|n(jw)|^2 - |d(jw)|^2 = 0``.  Of several crossings it keeps the gain margin
+    nearest 0 dB and the smallest ``|PM|``: python-control's ``stability_margins`` rule
+    (method ``"poly"``), which :func:`margins` calls; the start-up check uses this one so the
+    run does not import python-control.
+    """
+    num = np.array([p.stiffness_n_m * p.wn_rad_s**2])
+    den = open_loop_den(p)
+    num_iw = (1j) ** np.arange(len(num) - 1, -1, -1) * num
+    den_iw = (1j) ** np.arange(len(den) - 1, -1, -1) * den
+
+    def g(w: np.ndarray) -> Any:
+        with np.errstate(all="ignore"):  # the integrator's pole at w = 0: G is infinite there
+            return np.polyval(num, 1j * w) / np.polyval(den, 1j * w)
+
+    w180 = _real_positive_roots(np.polysub(np.polymul(num_iw.imag, den_iw.real), np.polymul(num_iw.real, den_iw.imag)))
+    r180 = g(w180)
+    keep = r180 <= 0.0
+    w180, r180 = w180[keep], r180[keep]
+    sq = lambda a: np.real(np.polymul(a, a.conj()))  # noqa: E731 - |a(jw)|^2 as a polynomial in w
+    wc = _real_positive_roots(np.polysub(sq(num_iw), sq(den_iw)))
+    wc = wc[wc > 0.0]
+    gm_db, wpc = math.inf, math.nan
+    if w180.size:
+        with np.errstate(all="ignore"):
+            gm = 1.0 / np.abs(r180)
+        if not np.isinf(gm).all():
+            with np.errstate(all="ignore"):
+                i = int(np.argmin(np.abs(np.log(gm))))
+            gm_db = 20 * math.log10(gm[i]) if math.isfinite(gm[i]) and gm[i] > 0 else math.inf
+            wpc = float(w180[i])
+    pm, wgc = math.inf, math.nan
+    if wc.size:
+        pms = np.remainder(np.angle(g(wc), deg=True), 360.0) - 180.0
+        i = int(np.argmin(np.abs(pms)))
+        pm, wgc = float(pms[i]), float(wc[i])
+    return Margins(
+        gain_margin_db=float(gm_db), phase_margin_deg=pm, gain_crossover_rad_s=wgc, phase_crossover_rad_s=wpc
+    )
+
+
 def closed_loop_poles(p: LoopParams) -> np.ndarray:
     """Poles of the closed loop eq 5.8 (python-control), sorted by real part then imaginary part."""
+    import control
+
     poles = np.asarray(control.poles(closed_loop(p)), dtype=complex)
     return poles[np.lexsort((poles.imag, poles.real))]
 
@@ -425,7 +491,7 @@ def check_admittance(cfg: WalkerConfig) -> list[str]:
             f"plant.zeta = {p.zeta:g}, plant.wn_rad_s = {p.wn_rad_s:g} rad/s. "
             f"At this J the exact Routh-Hurwitz region (eqs 5.10-5.11) is {format_intervals(intervals)} N*s/m{any_j}."
         )
-    m = margins(p)
+    m = margins_poly(p)  # python-control's margins() without its import (tests: they agree)
     return [
         f"admittance (J = {p.mass_kg:g} kg, b = {p.damping_ns_m:g} N*s/m): {w}"
         for w in margin_warnings(m, cfg.admittance.min_gain_margin_db, cfg.admittance.min_phase_margin_deg)
