@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: Imports on the start-up path, each timed alone in a fresh interpreter.
 IMPORTS = {
     "python itself": "pass",
-    "walker_qp.controller (numpy, filterpy, solvers)": "import walker_qp.controller",
+    "walker_qp.controller (numpy, scipy, solvers: daqp, osqp)": "import walker_qp.controller",
     "solvers (with cvxpy if imported eagerly)": "import solvers",
     "cvxpy": "import cvxpy",
     "python-control (the run's stability check; imports matplotlib)": "import control",
@@ -75,17 +75,21 @@ def machine_parallelism(workers: int = 2, n: int = 4_000_000) -> dict[str, float
     return {"workers": workers, "alone_s": alone, "together_s": together, "speedup_ceiling": workers * alone / together}
 
 
-def _wall(cmd: list[str], env: dict[str, str]) -> float:
+def _wall(cmd: list[str], env: dict[str, str], cwd: Path = ROOT) -> float:
     t0 = time.perf_counter()
-    subprocess.run(cmd, env=env, check=True, capture_output=True, cwd=ROOT)
+    subprocess.run(cmd, env=env, check=True, capture_output=True, cwd=cwd)
     return time.perf_counter() - t0
 
 
-def startup(repeats: int = 3) -> dict[str, Any]:
-    """Launch-to-first-cycle of ``python -m walker_qp.run`` (median of ``repeats``) and import costs."""
+def startup(repeats: int = 3, root: Path = ROOT) -> dict[str, Any]:
+    """Launch-to-first-cycle of ``python -m walker_qp.run`` (median of ``repeats``) and import costs.
+
+    ``root``: the source tree to launch (another checkout, e.g. the commit before a change, for a
+    before/after measured in the same run: see ``--baseline``).
+    """
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    out: dict[str, Any] = {"first_cycle_s": {}, "imports_s": {}}
+    env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    out: dict[str, Any] = {"tree": str(root), "first_cycle_s": {}, "imports_s": {}}
     with tempfile.TemporaryDirectory(prefix="bench_startup_") as tmp:
         for label, extra in (("memory", ["--backend", "memory"]), ("virtual CAN (default)", [])):
             walls = []
@@ -104,13 +108,29 @@ def startup(repeats: int = 3) -> dict[str, Any]:
                     "--no-can-log",
                 ]
                 t0 = time.time()
-                res = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True, cwd=ROOT)
+                res = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True, cwd=root)
                 line = next(ln for ln in res.stdout.splitlines() if ln.startswith("{"))
                 walls.append(json.loads(line)["first_cycle_unix_s"] - t0)
             out["first_cycle_s"][label] = sorted(walls)[len(walls) // 2]
     for label, stmt in IMPORTS.items():
-        walls = sorted(_wall([sys.executable, "-c", stmt], env) for _ in range(repeats))
+        walls = sorted(_wall([sys.executable, "-c", stmt], env, root) for _ in range(repeats))
         out["imports_s"][label] = walls[len(walls) // 2]
+    return out
+
+
+def startup_compare(baseline: Path, rounds: int = 3) -> dict[str, Any]:
+    """:func:`startup` of this tree and of ``baseline``, alternating round by round (same load)."""
+    runs: dict[str, list[dict[str, Any]]] = {"this": [], "baseline": []}
+    for _ in range(rounds):
+        runs["this"].append(startup(1))
+        runs["baseline"].append(startup(1, baseline))
+    out: dict[str, Any] = {}
+    for key, rs in runs.items():
+        med = {
+            part: {k: sorted(r[part][k] for r in rs)[len(rs) // 2] for k in rs[0][part]}
+            for part in ("first_cycle_s", "imports_s")
+        }
+        out[key] = {"tree": rs[0]["tree"], **med}
     return out
 
 
@@ -187,9 +207,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--serial-trials", type=int, default=4, help="trials for the per-core throughput")
     p.add_argument("--scheduler", help="also run on this Dask scheduler (tcp://HOST:PORT)")
     p.add_argument("--startup-only", action="store_true", help="only the start-up measurement")
+    p.add_argument(
+        "--baseline",
+        type=Path,
+        metavar="TREE",
+        help="with --startup-only: also measure the start-up of this other checkout, alternating with this one",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.startup_only:
+        load0 = os.getloadavg()
+        if args.baseline is not None:
+            both = startup_compare(args.baseline.resolve())
+            both["loadavg"] = [load0, os.getloadavg()]
+            if args.json:
+                print(json.dumps(both, indent=1))
+            else:
+                print(f"load average {load0[0]:.1f} before / {os.getloadavg()[0]:.1f} after; rounds alternate trees")
+                for key in ("this", "baseline"):
+                    print(f"[{key}: {both[key]['tree']}]")
+                    print_startup(both[key])
+            return 0
         st = startup()
         st["loadavg"] = os.getloadavg()
         if args.json:
