@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import math
 import os
 import sys
 import time
@@ -126,6 +127,64 @@ def run(rate_hz: float, cycles: int, cvxpy_every: int, reference: bool = True) -
     return out
 
 
+def guard_side_by_side(cycles: int = 12000, repeats: int = 5) -> dict[str, Any]:
+    """The hard-row guard two ways on the same recorded cycles, interleaved (same load).
+
+    ``general``: what the filter did before issue #13's speed-up -- ``Problem.hard_halfspaces``
+    (masking and stacking), ``halfspace_violation`` of the solution and ``enforce_hard_limits`` of
+    its twist; ``preallocated``: the filter's :class:`HardRows` (same numbers, bit for bit:
+    ``tests/test_hard_rows.py``).  Per cycle [us], the median over cycles of the best of ``repeats``.
+    """
+    from solvers.base import halfspace_violation
+    from walker_qp.safety_filter import enforce_hard_limits
+
+    sc = shipped("default")
+    cfg = merge(load_config(), {"control": {"rate_hz": 1000.0}, "qp": {"solve_deadline_us": 1e6}})
+    ctl = Controller(cfg, make_solver(cfg))
+    be = InMemoryBackend(cfg, sc)
+    meas = be.reset()
+    recorded = []
+    for k in range(cycles):
+        cmd = ctl.step(meas)
+        pr = ctl.filter.last_problem
+        if k % 20 == 0 and pr is not None:
+            recorded.append((pr.copy(), ctl.solver.solve(pr).x.copy(), ctl.odometry.frame.t.copy()))
+        meas = be.step(cmd)
+    b = ctl.filter.builder
+    own = b.problem
+    w_max = b.w_max
+    clock = time.perf_counter
+    general, prealloc, tunnel_on = [], [], 0
+    for pr, x, t in recorded:
+        own.A[:], own.l[:], own.u[:] = pr.A, pr.l, pr.u
+        assert own.hard_rows is not None and pr.hard_rows is not None
+        own.hard_rows[:] = pr.hard_rows
+        tunnel_on += bool(pr.hard_rows[6])
+        u = np.array(x[:3])
+        best_g = best_p = math.inf
+        for _ in range(repeats):
+            t0 = clock()
+            hard = own.hard_halfspaces()
+            halfspace_violation(*hard, x)
+            enforce_hard_limits(u, t, w_max, halfspaces=hard)
+            t1 = clock()
+            b.hard.update(own)
+            b.hard.violation(x)
+            b.hard.enforce(u)
+            t2 = clock()
+            best_g, best_p = min(best_g, t1 - t0), min(best_p, t2 - t1)
+        general.append(best_g * 1e6)
+        prealloc.append(best_p * 1e6)
+    g_med, p_med = float(np.median(general)), float(np.median(prealloc))
+    return {
+        "cycles": len(recorded),
+        "tunnel_cycles": tunnel_on,
+        "general_us": g_med,
+        "preallocated_us": p_med,
+        "speedup": g_med / p_med,
+    }
+
+
 def trial_speed(scenario: str = "fall_S1", repeats: int = 2) -> dict[str, Any]:
     """A 200 Hz in-memory trial: simulated s per wall s (best of ``repeats``, after a warm-up)."""
     from sim.trials import run_trial
@@ -148,11 +207,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cvxpy-every", type=int, default=40, help="re-solve every Nth QP with cvxpy")
     p.add_argument("--no-reference", action="store_true", help="skip the filterpy controller side by side")
     p.add_argument("--no-trial", action="store_true", help="skip the 200 Hz trial timing")
+    p.add_argument("--no-parts", action="store_true", help="skip the guard/trigger side-by-side timings")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     r = run(args.rate_hz, args.cycles, args.cvxpy_every, reference=not args.no_reference)
     if not args.no_trial:
         r["trial"] = trial_speed()
+    if not args.no_parts:
+        r["guard"] = guard_side_by_side()
     if args.json:
         print(json.dumps(r))
         return 0
@@ -182,6 +244,13 @@ def main(argv: list[str] | None = None) -> int:
         + f"  (sum {sum(st.values()):.1f})"
     )
     print(f"  steps longer than the period: {r['steps_over_period']}; targets: {r['targets']}")
+    if "guard" in r:
+        gd = r["guard"]
+        print(
+            f"  hard-row guard on {gd['cycles']} recorded cycles ({gd['tunnel_cycles']} with the tunnel), interleaved: "
+            f"general functions {gd['general_us']:.1f} us, preallocated HardRows {gd['preallocated_us']:.1f} us "
+            f"= {gd['speedup']:.1f}x"
+        )
     if "trial" in r:
         t = r["trial"]
         print(

@@ -36,6 +36,7 @@ the command that leaves the filter satisfy the hard rows exactly.
 from __future__ import annotations
 
 import math
+import operator
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -163,6 +164,123 @@ def enforce_hard_limits(
     return scale_into(u, g[:, :3], h)
 
 
+class HardRows:
+    """This cycle's hard rows as half-spaces ``G x <= h``, in arrays allocated once (issue #13).
+
+    The same half-spaces as :meth:`solvers.base.Problem.hard_halfspaces` -- each finite side of
+    each hard row: both sides of the wheel box (rows 0-3), the upper side of each slip-polygon
+    face in use (rows 6.. while the tunnel is on) -- in another order: the wheel rows' upper
+    sides, their lower sides, then the faces.  That changes no number: :meth:`violation` is a
+    max and :meth:`enforce` a ratio test (a min) over rows, each row's product comes from the
+    same BLAS call on the same values, and every elementwise step is the one
+    :func:`solvers.base.halfspace_violation` and :func:`scale_into` take
+    (``tests/test_hard_rows.py`` checks both bit for bit).  What it saves is the masking,
+    stacking and temporaries of building and reading them (~10 small numpy calls per use).
+
+    Parameters
+    ----------
+    n_vars
+        Columns of ``G`` (the QP's variables: the twist and the slacks).
+    wheel_rows, poly_rows
+        The wheel-box rows (always hard, both bounds finite) and the slip-polygon rows
+        (hard while the tunnel is on, lower bound ``-INF``) of the builder's layout.
+    margin
+        The guard's relative margin (:data:`GUARD_MARGIN`).
+    """
+
+    def __init__(self, problem: Problem, wheel_rows: slice, poly_rows: slice, margin: float = GUARD_MARGIN) -> None:
+        a, lo, up = problem.A, problem.l, problem.u
+        self.problem = problem
+        nw = wheel_rows.stop - wheel_rows.start
+        npoly = poly_rows.stop - poly_rows.start
+        # the builder writes the wheel box's bounds once (they never change): read them once here
+        if not (np.all(np.abs(up[wheel_rows]) < INF) and np.all(np.abs(lo[wheel_rows]) < INF)):
+            raise ValueError("the wheel rows' bounds must be finite")
+        self.margin = margin
+        rows = 2 * nw + npoly
+        self.g = np.zeros((rows, problem.n))
+        self.h = np.zeros(rows)
+        self.h[:nw], self.h[nw : 2 * nw] = up[wheel_rows], -lo[wheel_rows]
+        self._denom = np.maximum(1.0, np.abs(self.h))  # max(1, |h|): the violation's scale
+        self._hm = self.h * (1.0 - margin)  # the guard's bound
+        self._gx = np.zeros(rows)
+        self._over = np.zeros(rows, dtype=bool)
+        # views made once: of the problem's rows, and of these arrays per row count in use
+        self._a_w, self._a_p, self._up_p = a[wheel_rows], a[poly_rows], up[poly_rows]
+        self._g_up, self._g_lo, self._g_p = self.g[:nw], self.g[nw : 2 * nw], self.g[2 * nw :]
+        self._h_p, self._d_p, self._hm_p = self.h[2 * nw :], self._denom[2 * nw :], self._hm[2 * nw :]
+        self._poly0 = poly_rows.start
+        self._hard = problem.hard_rows
+        self._views: dict[int, tuple[Array, ...]] = {}
+        self.k = 2 * nw  # rows in use this cycle
+        self._base = 2 * nw
+        self._set_k(self._base)
+
+    def _set_k(self, k: int) -> None:
+        v = self._views.get(k)
+        if v is None:
+            g = self.g[:k]
+            v = self._views[k] = (g, g[:, :3], self.h[:k], self._denom[:k], self._hm[:k], self._gx[:k], self._over[:k])
+        self.k = k
+        self._g, self._g3, self._h, self._d, self._hmk, self._gxk, self._overk = v
+        self._hm_rows = self._hmk.tolist()  # the guard's bounds as floats (refreshed with the faces)
+
+    def update(self, problem: Problem) -> tuple[Array, Array]:
+        """Read this cycle's hard rows off the builder's ``problem``; return ``(G, h)`` (views)."""
+        if problem is not self.problem:
+            raise ValueError("HardRows reads the problem of the builder that owns it")
+        self._g_up[...] = self._a_w
+        np.negative(self._a_w, out=self._g_lo)
+        hard = self._hard
+        k = self._base
+        if hard is not None and hard[self._poly0]:  # the faces are hard together (the tunnel is on)
+            faces = self._up_p
+            if all(map(INF.__gt__, faces.tolist())):  # every face in use (< INF, no NaN): the usual case
+                self._g_p[...] = self._a_p
+                h = self._h_p
+                h[...] = faces
+                k += h.shape[0]
+                d = self._d_p
+            else:  # faces freed along an axis with no support force (the safety zone's forward axis)
+                keep = np.flatnonzero(faces < INF)
+                n = keep.size
+                self._g_p[:n] = self._a_p[keep]
+                h = self._h_p[:n]
+                h[...] = faces[keep]
+                k += n
+                d = self._d_p[:n]
+            np.abs(h, out=d)
+            np.maximum(1.0, d, out=d)
+            np.multiply(h, 1.0 - self.margin, out=self._hm_p[: h.shape[0]])
+        if k != self.k:
+            self._set_k(k)
+        if k > self._base:
+            self._hm_rows = self._hmk.tolist()
+        return self._g, self._h
+
+    def violation(self, x: Array) -> float:
+        """:func:`solvers.base.halfspace_violation` of this cycle's rows at ``x`` (same number)."""
+        gx = self._gxk
+        np.dot(self._g, x[: self.g.shape[1]], out=gx)
+        gx -= self._h
+        gx /= self._d
+        rows = gx.tolist()  # a Python max of a few floats: exact, and a fraction of numpy's reduction
+        if math.isfinite(sum(rows)):
+            return max(rows)
+        # a non-finite x makes every row NaN or inf (its zero coefficients too): the general function
+        return halfspace_violation(self._g, self._h, x)
+
+    def enforce(self, u: Array) -> tuple[Array, float]:
+        """:func:`scale_into` of the twist ``u`` on this cycle's rows (same result; no scaling: no copy)."""
+        u0, u1, u2 = u.tolist()
+        if not math.isfinite(u0 + u1 + u2):  # NaN, inf or overflow: the general function decides
+            return scale_into(u, self._g3, self._h, self.margin)
+        np.dot(self._g3, u, out=self._gxk)
+        if not any(map(operator.gt, self._gxk.tolist(), self._hm_rows)):  # = np.any(g @ u > (1 - m) h)
+            return u, 1.0
+        return scale_into(u, self._g3, self._h, self.margin)  # a limit binds (rare): the ratio test itself
+
+
 class QPBuilder:
     """Writes the per-cycle QP into preallocated arrays (no allocation per cycle).
 
@@ -230,6 +348,8 @@ class QPBuilder:
         self.poly_row_norm = np.zeros(self.sides)
         self._neg_w = -self.w_diag
         self._tmp3 = np.zeros(3)
+        #: this cycle's hard half-spaces, read off the problem once per cycle by the safety filter
+        self.hard = HardRows(pr, WHEEL_ROWS, self.poly_rows)
 
     def build(self, u_ref: Array, u_prev: Array, t: Array, tunnel: TunnelInputs | None) -> Problem:
         """Fill the QP for this cycle and return it (the same object every cycle).
@@ -436,9 +556,7 @@ class SafetyFilter:
         d[2] = float(np.clip(d[2], -self.decel_step / lever, self.decel_step / lever))
         return prev + d
 
-    def _judge(
-        self, backend: Backend, problem: Problem, budget_s: float, res: FilterResult, halfspaces: tuple[Array, Array]
-    ) -> tuple[Any, str]:
+    def _judge(self, backend: Backend, problem: Problem, budget_s: float, res: FilterResult) -> tuple[Any, str]:
         """Solve with ``backend`` and check the answer: ``(solution or None, rejection reason or '')``."""
         try:
             sol = backend.solve(problem)
@@ -448,11 +566,11 @@ class SafetyFilter:
         res.iterations, res.status = sol.iterations, sol.status
         if not sol.found:
             return sol, f"solver failed: {sol.status}"
-        if not np.all(np.isfinite(sol.x)):
+        if not all(map(math.isfinite, sol.x.tolist())):
             return sol, "non-finite solution"
         if sol.total_time > budget_s:
             return sol, f"deadline: {sol.total_time * 1e6:.0f} us > {budget_s * 1e6:.0f} us"
-        viol = halfspace_violation(*halfspaces, sol.x)
+        viol = self.builder.hard.violation(sol.x)  # = solvers.base.halfspace_violation on the hard rows
         res.hard_violation = max(viol, 0.0)
         if viol > self.tol:
             return sol, f"hard row violated: {viol:.2e} > {self.tol:.0e}"
@@ -474,8 +592,9 @@ class SafetyFilter:
         t1 = time.perf_counter()
         self.last_problem = problem
         res = FilterResult(command=np.zeros(3), source="qp", build_us=(t1 - t0) * 1e6)
-        hard = problem.hard_halfspaces()  # once a cycle: the judge's check and the guard read the same rows
-        sol, reason = self._judge(self.backend, problem, self.deadline_s, res, hard)
+        # once a cycle, into preallocated arrays: the judge's check and the guard read the same rows
+        b.hard.update(problem)  # = problem.hard_halfspaces(), rows in another order
+        sol, reason = self._judge(self.backend, problem, self.deadline_s, res)
         if reason:
             res.reason = reason
             self.stats.count(self.stats.primary_rejected, reason)
@@ -485,7 +604,7 @@ class SafetyFilter:
                 spent = sol.total_time if sol is not None else time.perf_counter() - t1
                 left = self.deadline_s - spent
                 if left > 0.0:
-                    sol, why = self._judge(self.secondary, problem, left, res, hard)
+                    sol, why = self._judge(self.secondary, problem, left, res)
                 else:
                     why = "deadline: no time left"
                 if why:
@@ -503,7 +622,7 @@ class SafetyFilter:
             assert sol is not None
             u_cmd = np.array(sol.x[:3])
             res.slack_n = b.slack_n(sol.x[3:5])
-        res.command, res.scale = enforce_hard_limits(u_cmd, t, b.w_max, halfspaces=hard)
+        res.command, res.scale = b.hard.enforce(u_cmd)  # = enforce_hard_limits(u_cmd, t, w_max, problem)
         return res
 
     def fallback_target(self, u_ref: Array, tunnel: TunnelInputs | None) -> Array:
