@@ -67,12 +67,18 @@ def heading_frame_kinematics(inp: TriggerInputs) -> tuple[float, float, float, f
     (v_fwd [m/s], v_lat [m/s], a_fwd [m/s^2], a_lat [m/s^2])
     """
     c, s = math.cos(inp.heading_rad), math.sin(inp.heading_rad)
-    vx, vy = inp.velocity_mps
-    ax, ay = inp.acceleration_mps2
+    vx, vy = _pair(inp.velocity_mps)
+    ax, ay = _pair(inp.acceleration_mps2)
     v_fwd, v_lat = c * vx + s * vy, -s * vx + c * vy
     a_fwd, a_lat = c * ax + s * ay, -s * ax + c * ay
-    w = inp.yaw_rate_rad_s
+    w = float(inp.yaw_rate_rad_s)
     return v_fwd, v_lat, a_fwd + w * v_lat, a_lat - w * v_fwd
+
+
+def _pair(v: Array | tuple[float, float]) -> tuple[float, float]:
+    """``(x, y)`` as Python floats (numpy scalars compute the same numbers, several times slower)."""
+    x, y = v.tolist() if isinstance(v, np.ndarray) else v
+    return float(x), float(y)
 
 
 def sgc_value(f: float, f_hat: float, f_ddot: float) -> float:
@@ -129,7 +135,8 @@ class StableGaitCriterion:
         """Re-arm: forget the EMA and the displacement integrals."""
         self.f = self.f_hat = 0.0
         self.f_slope = 0.0
-        self.v_walker_mean = np.zeros(3)
+        self._mean = [0.0, 0.0, 0.0]  # the walker twist's moving mean, floats (v_walker_mean)
+        self._dev = np.zeros(3)  # its deviation this cycle, for the norm
         self.since_transition_s = 0.0
         self.fx = self.fx_hat = 0.0
         self.v_mean = 0.0
@@ -143,27 +150,32 @@ class StableGaitCriterion:
         return self.step_time.value_s if self.cfg.sgc_estimate_step_time else self.cfg.sgc_step_time_s
 
     def update(self, inp: TriggerInputs) -> bool:
-        """Advance one cycle; True when the gait is unstable (``g > delta``)."""
+        """Advance one cycle; True when the gait is unstable (``g > delta``).
+
+        Scalar Python floats throughout (the same IEEE operations as on numpy scalars, in the
+        same order, so the same numbers; a fraction of the cost on 2-element inputs).
+        """
         v_fwd, v_lat, a_fwd, a_lat = heading_frame_kinematics(inp)
         dt = inp.dt_s
+        cfg = self.cfg
         self._track_gait_transitions(inp.walker_velocity_mps, dt)
         self.f += v_lat * dt
         self.g = sgc_value(self.f, self.f_hat, a_lat)
-        lateral = self.g > self.delta_scale * self.cfg.sgc_delta_m2_s2
+        lateral = self.g > self.delta_scale * cfg.sgc_delta_m2_s2
         k = dt / max(self.tau_s, dt)
         if not lateral:
             self._update_midline(k, dt)
-            if self.cfg.sgc_estimate_step_time:
+            if cfg.sgc_estimate_step_time:
                 self.step_time.update(inp.t_s, self.f - self.f_hat)
         forward = False
-        if self.cfg.sgc_forward:
+        if cfg.sgc_forward:
             # forward displacement about the moving-mean progression, same lemma: periodic in
             # steady gait (two oscillations a stride), judged under the same arming as the lateral.
             # Only a forward divergence counts: ahead of the mean and accelerating forward; the
             # mirror case (behind and decelerating) is what every stop looks like.
             self.fx += (v_fwd - self.v_mean) * dt
             self.g_fwd = sgc_value(self.fx, self.fx_hat, a_fwd) if a_fwd > 0.0 else 0.0
-            forward = self.g_fwd > self.delta_scale * self.cfg.sgc_forward_delta_m2_s2
+            forward = self.g_fwd > self.delta_scale * cfg.sgc_forward_delta_m2_s2
             if not forward:
                 self.v_mean += k * (v_fwd - self.v_mean)
                 self.fx_hat += k * (self.fx - self.fx_hat)
@@ -193,13 +205,24 @@ class StableGaitCriterion:
         """A transition: the walker's twist leaves its one-stride moving mean by more than
         ``sgc_transition_mps`` (the walker follows the user's intent, not the sway): starts,
         stops, side steps, turn entries and reversals."""
-        v = np.asarray(velocity_mps, dtype=float)
+        v0, v1, v2 = velocity_mps
         k = dt / max(2.0 * self.tau_s, dt)
-        self.v_walker_mean += k * (v - self.v_walker_mean)
-        if float(np.linalg.norm(v - self.v_walker_mean)) > self.cfg.sgc_transition_mps:
+        m = self._mean
+        m0, m1, m2 = m[0] + k * (v0 - m[0]), m[1] + k * (v1 - m[1]), m[2] + k * (v2 - m[2])
+        m[0], m[1], m[2] = m0, m1, m2
+        d = self._dev
+        d[0], d[1], d[2] = v0 - m0, v1 - m1, v2 - m2
+        # |v - mean| as np.linalg.norm computes it (sqrt of numpy's dot: the same bits; a plain
+        # Python sum of squares rounds differently in ~10 % of cases)
+        if math.sqrt(d.dot(d)) > self.cfg.sgc_transition_mps:
             self.since_transition_s = 0.0
         else:
             self.since_transition_s += dt
+
+    @property
+    def v_walker_mean(self) -> Array:
+        """One-stride moving mean of the walker's twist (m/s, m/s, l' rad/s)."""
+        return np.array(self._mean)
 
     def _update_midline(self, k: float, dt: float) -> None:
         """EMA of ``f`` (eq 7.23's ``f_hat``), optionally trend-corrected (Holt).
