@@ -18,7 +18,7 @@ from walker_qp.safety_filter import QPBuilder, enforce_hard_limits
 
 
 def _rows(g: np.ndarray, h: np.ndarray) -> list[tuple[float, ...]]:
-    return sorted(tuple(r) + (b,) for r, b in zip(g.tolist(), h.tolist(), strict=True))
+    return sorted((*r, b) for r, b in zip(g.tolist(), h.tolist(), strict=True))
 
 
 @pytest.mark.parametrize("kind", INPUT_KINDS)
