@@ -50,3 +50,11 @@ def test_hard_rows_decide_bit_for_bit_as_the_general_functions(kind: str) -> Non
     assert b.hard.violation(bad) == halfspace_violation(g_ref, h_ref, bad) == np.inf
     got, lam = b.hard.enforce(bad[:3].copy())
     assert lam == 0.0 and np.array_equal(got, np.zeros(3))
+
+
+def test_hard_rows_refuse_a_problem_whose_arrays_were_replaced() -> None:
+    # the views are of the builder's arrays: reading replaced ones would guard stale rows
+    b = QPBuilder(WalkerConfig())
+    b.problem.u = b.problem.u.copy()
+    with pytest.raises(ValueError, match="arrays of the builder's problem"):
+        b.hard.update(b.problem)

@@ -211,6 +211,7 @@ class HardRows:
         self._h_p, self._d_p, self._hm_p = self.h[2 * nw :], self._denom[2 * nw :], self._hm[2 * nw :]
         self._poly0 = poly_rows.start
         self._hard = problem.hard_rows
+        self._arrays = (a, lo, up, problem.hard_rows)  # the views above are of these very arrays
         self._views: dict[int, tuple[Array, ...]] = {}
         self.k = 2 * nw  # rows in use this cycle
         self._base = 2 * nw
@@ -227,8 +228,14 @@ class HardRows:
 
     def update(self, problem: Problem) -> tuple[Array, Array]:
         """Read this cycle's hard rows off the builder's ``problem``; return ``(G, h)`` (views)."""
-        if problem is not self.problem:
-            raise ValueError("HardRows reads the problem of the builder that owns it")
+        arrays = self._arrays
+        if problem is not self.problem or not (
+            problem.A is arrays[0]
+            and problem.l is arrays[1]
+            and problem.u is arrays[2]
+            and problem.hard_rows is arrays[3]
+        ):  # the views would be stale: refuse (the controller then stops safely) rather than guard old rows
+            raise ValueError("HardRows reads the arrays of the builder's problem it was made for")
         self._g_up[...] = self._a_w
         np.negative(self._a_w, out=self._g_lo)
         hard = self._hard
