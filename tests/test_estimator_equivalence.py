@@ -37,8 +37,10 @@ def measurements(n: int, dt: float, seed: int) -> np.ndarray:
     """Three axes of readings: a walk, a sway, a heading, noise, quantisation and two jumps."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) * dt
-    z = np.stack([0.4 * t + 0.02 * np.sin(2 * math.pi * t / 1.1), 0.025 * np.sin(2 * math.pi * t / 2.2),
-                  0.3 * np.sin(0.5 * t)], axis=1)
+    z = np.stack(
+        [0.4 * t + 0.02 * np.sin(2 * math.pi * t / 1.1), 0.025 * np.sin(2 * math.pi * t / 2.2), 0.3 * np.sin(0.5 * t)],
+        axis=1,
+    )
     z += rng.normal(0.0, 0.004, z.shape)
     z[n // 3 :, 1] += 0.05  # a step: the filters must agree through a large innovation too
     z[2 * n // 3 :, 0] -= 0.1
@@ -108,8 +110,11 @@ def test_controller_with_bank_commands_what_filterpy_controller_commands() -> No
     tunnel = 0
     for _ in range(round(7.0 / cfg.dt_s)):  # through the fall at 6 s (the SGC arms over the first strides)
         a, b = fast.step(meas), ref.step(meas)
-        worst = max(worst, float(np.max(np.abs(a.wheel_velocities_mps - b.wheel_velocities_mps))),
-                    float(np.max(np.abs(np.array(fast.record["est_position"]) - ref.record["est_position"]))))
+        worst = max(
+            worst,
+            float(np.max(np.abs(a.wheel_velocities_mps - b.wheel_velocities_mps))),
+            float(np.max(np.abs(np.array(fast.record["est_position"]) - ref.record["est_position"]))),
+        )
         tunnel += fast.fall.tunnel_on
         meas = be.step(a)
     assert tunnel > 0
@@ -127,3 +132,17 @@ def test_torso_noise_is_filterpys_white_jerk_q_bit_for_bit(dt: float) -> None:
     assert q.dtype == ref.dtype and q.shape == (3, 3)
     assert np.array_equal(q, ref)
     assert r == cfg.torso_measurement_std_m**2
+
+
+@pytest.mark.parametrize("dt", [0.001, 0.0025, 0.005, 0.01])
+def test_encoder_noise_is_filterpys_continuous_white_jerk_q_bit_for_bit(dt: float) -> None:
+    from filterpy.common import Q_continuous_white_noise
+
+    from walker_qp.config import SensorConfig
+    from walker_qp.estimation import encoder_noise
+
+    cfg, sensor = EstimatorConfig(), SensorConfig()
+    q, r = encoder_noise(cfg, sensor, dt)
+    ref = Q_continuous_white_noise(dim=3, dt=dt, spectral_density=cfg.encoder_jerk_density)
+    assert q.dtype == ref.dtype and np.array_equal(q, ref)
+    assert r == (sensor.encoder_accuracy_m / 3.0) ** 2

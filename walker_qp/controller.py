@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 import solvers
 from walker_qp.admittance import Admittance
 from walker_qp.config import WalkerConfig
-from walker_qp.estimation import KalmanBank, Odometry, StateEstimator, torso_noise
+from walker_qp.estimation import EncoderFilter, KalmanBank, Odometry, StateEstimator, torso_noise
 from walker_qp.fall_prevention import FallPrevention, SpeedObserver, TunnelState
 from walker_qp.kinematics import Kinematics
 from walker_qp.log import RateLimitedLog
@@ -169,6 +169,9 @@ class Controller:
             h_rows=[h_torso, h_torso, np.array([1.0, 0.0, 0.0])],
         )
         self.odometry = Odometry(self.kin, np.zeros(2))
+        # the wheel readings are filtered before the odometry (estimation.EncoderFilter: raw noise through
+        # the caster kinematics drifts the pose in proportion to the rate)
+        self.encoders = EncoderFilter(cfg.estimator, cfg.sensor, self.dt_s)
         self._z = np.zeros(3)  # the torso filter's reading, reused every cycle
         self._max_force_n = cfg.sensor.max_force_n
         self._jump_step_m = 5.0 * cfg.limits.wheel_speed_max_mps * self.dt_s  # per cycle since the last valid reading
@@ -179,7 +182,7 @@ class Controller:
         self.marks = [0.0] * 9
         self.trigger = make_trigger(cfg.trigger, self.dt_s)
         self._zone = isinstance(self.trigger, SafetyZone)
-        self.fall = FallPrevention(cfg.tunnel, cfg.plant)
+        self.fall = FallPrevention(cfg.tunnel, cfg.plant, cfg.interaction)
         self.speed = SpeedObserver(cfg.tunnel.speed_filter_bandwidth_rad_s, self.dt_s)
         self.log = RateLimitedLog()
         self.reset(alphas0_rad)
@@ -189,6 +192,8 @@ class Controller:
         homed = self.cfg.geometry.homed_caster_angle_rad
         a0 = np.full(2, homed) if alphas0_rad is None else np.asarray(alphas0_rad, dtype=float)
         self.odometry.reset(a0, pose0)
+        self.encoders.reset()
+        self._last_raw: list[float] | None = None  # the last valid raw reading (the jump check)
         self.estimator.reset(pose0)
         self.torso.reset(pose0)
         self.trigger.reset()
@@ -223,7 +228,7 @@ class Controller:
         if ok:
             pos = wheels.tolist()
             ok = math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2]) and math.isfinite(pos[3])
-        last = self.odometry.last_positions
+        last = self._last_raw
         if ok and last is not None:
             assert pos is not None
             # the wheels may have moved for every cycle since the last valid reading (an outage
@@ -237,6 +242,8 @@ class Controller:
                 and abs(pos[3] - last[3]) <= jump
             )
         self._encoder_gap = 0 if ok else self._encoder_gap + 1
+        if ok:
+            self._last_raw = pos
         if not ok:
             faults.append("encoder_invalid")
         if not math.isfinite(meas.age_s) or meas.age_s > self.cfg.control.stale_after_s:
@@ -254,16 +261,16 @@ class Controller:
         if not self.fall.tunnel_on:
             return None
         k = np.full(2, tun.stiffness_n_m)
-        self.fall.anchor_m = drag_anchor(pos, self.fall.anchor_m, k, self.filter.builder.max_spring_force_n)
+        reach = self.filter.builder.max_spring_force_n
+        if self.fall.stopping:
+            # the shaped stop: a spring about the planned stop, no damper (the ZV-shaped command is the
+            # damping; a damper on v+ would read the plan itself as a push and cap it at 80 N)
+            anchor, b = drag_anchor(pos, self.fall.stop_anchor(), k, reach), np.zeros(2)
+        else:
+            self.fall.anchor_m = drag_anchor(pos, self.fall.anchor_m, k, reach)
+            anchor, b = self.fall.anchor_m, np.full(2, tun.damping_ns_m)
         return TunnelInputs(
-            self.fall.ramp,
-            heading,
-            pos,
-            self.fall.law_velocity(vel_cmd_world),
-            self.fall.anchor_m,
-            force_world,
-            k,
-            np.full(2, tun.damping_ns_m),
+            self.fall.ramp, heading, pos, self.fall.law_velocity(vel_cmd_world), anchor, force_world, k, b
         )
 
     def _zone_inputs(self, pos: Array, vel: Array, force: Array, heading: float) -> TunnelInputs | None:
@@ -343,7 +350,8 @@ class Controller:
             self.log.warning("faults", "cycle t=%.3f faults: %s", meas.t_s, ",".join(faults))
         marks[1] = time.perf_counter()
         odo = self.odometry
-        pose = odo.update4(*wheels) if wheels is not None else odo.pose
+        wf = self.encoders.update4(*wheels) if wheels is not None else self.encoders.predict()
+        pose = odo.update4(*wf) if wf is not None else odo.pose
         if faults and any(f in STOP_FAULTS for f in faults):
             return self._safe_stop(meas.t_s, faults, t_start)
         marks[2] = time.perf_counter()
@@ -408,7 +416,12 @@ class Controller:
         # admittance reference and the support law
         u_ref = self.admittance.reference(self.u_prev, np.array(wrench))
         tunnel = None
-        if self._zone or self.fall.tunnel_on:
+        if not self._zone and self.fall.coasting:
+            # the walker keeps its trigger speed until its shaped stop will end under the torso
+            # (FallPrevention.coast_s): no tunnel force yet, the wheel box still hard
+            v0 = self.fall.v0_mps
+            u_ref = np.array([c * v0[0] + s * v0[1], -s * v0[0] + c * v0[1], u_ref[2]])
+        elif self._zone or self.fall.tunnel_on:
             tunnel = self._tunnel_inputs(pos.copy(), np.array(vel_cmd_world), np.array(force_world), heading)
         t = odo.frame.t  # T at the caster angles now, built once by the odometry
         marks[5] = time.perf_counter()
