@@ -385,9 +385,11 @@ def soak(
         "rss_last_minute_mb": round(stats.rss[-1], 1) if stats.rss else None,
         "rss_growth_mb": round(growth, 1),
         "rss_minutes": len(stats.rss),
+        "rss_per_minute_mb": [round(x, 1) for x in stats.rss],
         "log_path": None if tmp else str(log_path),
         **log.stats(),
         "controller_faults": summary["faults"],
+        "stop_steps": dict(controller.stop_step.counts),
         "fallbacks": summary["fallbacks"],
         "false_triggers": summary["false_triggers"],
         "tethered_cycles": backend.tethered,
@@ -455,6 +457,11 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  false triggers {r['false_triggers']} (no fall in a soak), fallbacks {r['fallbacks']}, "
             f"patient stepped back to the walker {r['tethers']} times ({r['tethered_cycles']} cycles standing)"
+        )
+        st = r["stop_steps"]
+        print(
+            f"  stop cycles: {st['ramp']} plain ramp, {st['projected']} re-directed into the wheel box at "
+            f"the deceleration bound, {st['box_first']} where no command could keep both (wheel box kept)"
         )
         print(f"  cycle log: {r['log_messages_written']} messages, dropped {r['log_dropped']}, error {r['log_error']}")
         for f in r["failures"]:
