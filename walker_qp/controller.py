@@ -226,6 +226,7 @@ class Controller:
         self.filter.warm_up()
         self.u_prev = np.zeros(3)
         self._encoder_gap = 0  # cycles since the last valid encoder reading
+        self._stale_estimates = False  # a fault stop skipped the estimators' updates
         self.stats = ControllerStats()
         self.record: dict[str, Any] = {}
 
@@ -381,8 +382,18 @@ class Controller:
         wf = self.encoders.update4(*wheels) if wheels is not None else self.encoders.predict()
         pose = odo.update4(*wf) if wf is not None else odo.pose
         if faults and any(f in STOP_FAULTS for f in faults):
+            self._stale_estimates = True
             return self._safe_stop(meas.t_s, faults, t_start)
         marks[2] = time.perf_counter()
+        restart = self._stale_estimates
+        if restart:
+            # the filters missed the cycles of a fault stop (through an encoder outage the pose was
+            # held, then took the whole displacement at once): their velocities are stale, and one
+            # update would read the jump as a lurch of the torso (seen: a fall trigger 50 ms after a
+            # 0.5 s outage).  They start again at this cycle's pose and the trigger re-arms.
+            self._stale_estimates = False
+            self.estimator.reset(pose)
+            self.trigger.reset()
         est = self.estimator.update(pose)
         est_t = est.T.tolist()  # rows p, v, a; columns x, y, psi
         heading, yaw_rate = est_t[0][2], est_t[1][2]
@@ -396,6 +407,8 @@ class Controller:
         x, y, psi = pose.tolist()
         z = self._z
         z[:] = torso_reading(x, y, psi, force_world, vel_cmd_world, self._k_int, self._b_int)
+        if restart:
+            self.torso.reset(z)
         torso = self.torso.update(z)
         tor_t = torso.T.tolist()
         marks[3] = time.perf_counter()

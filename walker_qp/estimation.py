@@ -334,19 +334,23 @@ class EncoderFilter:
         if not self.enabled:
             self.positions_m = [w0, w1, w2, w3]
             return self.positions_m
-        if not self.started:  # start at the first reading, at rest
+        if not self.started:  # the first reading, or the first after an outage: start from it
             self.bank.reset(np.array([w0, w1, w2, w3]))
             self.started = True
         st = self.bank.update(np.array([w0, w1, w2, w3]))
         self.positions_m = st[:, 0].tolist()
         return self.positions_m
 
-    def predict(self) -> list[float] | None:
-        """A cycle without a valid reading: predict (eq 6.4), None before the first reading."""
-        if not self.enabled or not self.started:
-            return None
-        self.positions_m = self.bank.predict()[:, 0].tolist()
-        return self.positions_m
+    def predict(self) -> None:
+        """A cycle without a valid reading: nothing to filter; start again at the next reading.
+
+        Not a prediction (eq 6.4): an outage is a safe stop, so the wheels brake while a
+        triple integrator would carry the speed and acceleration from before it, and the
+        odometry would sum motion that did not happen (seen: a false fall trigger right after
+        a 0.5 s outage).  The pose is held instead and the first reading after the outage
+        gives the odometry the whole displacement at once, as the raw readings do.
+        """
+        self.started = False
 
     @property
     def speeds_mps(self) -> Array:
