@@ -379,8 +379,11 @@ class Controller:
             self.log.warning("faults", "cycle t=%.3f faults: %s", meas.t_s, ",".join(faults))
         marks[1] = time.perf_counter()
         odo = self.odometry
-        wf = self.encoders.update4(*wheels) if wheels is not None else self.encoders.predict()
-        pose = odo.update4(*wf) if wf is not None else odo.pose
+        if wheels is not None:
+            pose = odo.update4(*self.encoders.update4(*wheels))
+        else:  # no reading: the pose is held and the encoder filter starts again at the next one
+            self.encoders.predict()
+            pose = odo.pose
         if faults and any(f in STOP_FAULTS for f in faults):
             self._stale_estimates = True
             return self._safe_stop(meas.t_s, faults, t_start)
