@@ -93,8 +93,9 @@ def test_platform_matrix_is_eq_4_6_with_row_3_corrected():
     kin = Kinematics(geom)
     lp, th = 0.4, 0.6
     # eq 4.6 in the thesis axes, row 3's sign corrected (DESIGN.md known slips)
-    eq_4_6 = np.array([[1, 0, lp * math.sin(th)], [0, 1, -lp * math.cos(th)],
-                       [1, 0, -lp * math.sin(th)], [0, 1, lp * math.cos(th)]])
+    eq_4_6 = np.array(
+        [[1, 0, lp * math.sin(th)], [0, 1, -lp * math.cos(th)], [1, 0, -lp * math.sin(th)], [0, 1, lp * math.cos(th)]]
+    )
     to_thesis_rows = np.diag([1.0, -1.0, 1.0, -1.0])  # y flips
     from_thesis_cols = np.diag([1.0, -1.0, -1.0])  # y and yaw flip
     np.testing.assert_allclose(to_thesis_rows @ kin.platform @ from_thesis_cols, eq_4_6, atol=1e-12)
@@ -163,3 +164,26 @@ def test_wheel_matrix_matches_block_formula(alpha: float):
     for i, a in enumerate(alphas):
         blocks[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = kin.jw_inv @ rotation(a).T
     np.testing.assert_allclose(kin.wheel_matrix(alphas), blocks @ kin.platform, atol=1e-12)
+
+
+def test_baseline_rotation_is_the_rigid_yaw_and_ignores_the_along_baseline_inconsistency():
+    """Issue 11: the odometry's yaw change from the baseline's turn equals the platform's yaw for
+    any consistent wheel increments ``T(alpha) u`` (eqs 4.1-4.6), and a pivot displacement along the
+    baseline (the rigid-body inconsistency) leaves it unchanged, where the least-squares twist turns
+    part of it into yaw when the casters point differently."""
+    from walker_qp.kinematics import baseline_rotation
+
+    kin = Kinematics(GeometryConfig())
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        al = rng.uniform(-math.pi, math.pi, 2)
+        u = rng.uniform(-0.05, 0.05, 3)
+        d = kin.wheel_matrix(al) @ u
+        assert baseline_rotation(*al, *d, kin.jw_rows, kin.baseline_m) == pytest.approx(u[2], abs=1e-12)
+        assert kin.yaw_change(al, d) == pytest.approx(u[2], abs=1e-12)
+    # ASOC 2's pivot pushed 1 cm along the baseline (left-right: y), the casters 45 degrees apart
+    al = np.array([-math.pi / 2, -math.pi / 4])
+    push = np.linalg.solve(kin.jw, rotation(al[1]).T @ np.array([0.0, 0.01]))  # its two wheel increments
+    d = np.concatenate([np.zeros(2), push])
+    assert baseline_rotation(*al, *d, kin.jw_rows, kin.baseline_m) == pytest.approx(0.0, abs=1e-15)
+    assert abs(kin.forward(d, al)[0][2]) > 5e-3  # least squares: 6e-3 rad of yaw from it

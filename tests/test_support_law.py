@@ -12,14 +12,14 @@ import math
 import numpy as np
 import pytest
 
-from sim.backend import InMemoryBackend
+from sim.backend import InMemoryBackend, SimWorld
 from sim.evaluation.oracle import ideal_walker_trial
 from sim.evaluation.runner import run_population_trial
 from sim.subjects import generate_population
 from sim.trials import trial_config
 from walker_qp.config import WalkerConfig
 from walker_qp.controller import Controller, make_solver
-from walker_qp.estimation import EncoderFilter, Odometry
+from walker_qp.estimation import EncoderFilter, KalmanBank, Odometry
 from walker_qp.kinematics import Kinematics
 from walker_qp.loop import run_loop
 from walker_qp.tunnel import coast_time, shaped_stop_distance, stop_displacement, stop_profile
@@ -82,6 +82,72 @@ def test_pose_error_bounds_on_a_turning_session(rate_hz, seconds):
     2.8-9.6 degrees off on such sessions at 200 Hz)."""
     pos, head = _pose_errors(next(s for s in SESSIONS if s.tags["session"] == "turns"), rate_hz, seconds)
     assert pos < 0.15 and head < 5.0, (pos, head)
+
+
+def _session(kind: str):
+    return next(s for s in SESSIONS if s.tags["session"] == kind)
+
+
+def _closed_loop(scenario, rate_hz: float) -> tuple[list[list[float]], float, float]:
+    """The whole session closed loop: its wheel commands, and the pose estimate's worst position [m]
+    and heading [deg] error against the simulator's truth (heading wrapped to (-180, 180])."""
+    cfg = trial_config(scenario, {"trigger": {"kind": "none"}, "control": {"rate_hz": rate_hz}})
+    ctl = Controller(cfg, make_solver(cfg))
+    cmds: list[list[float]] = []
+    worst = [0.0, 0.0]
+
+    def watch(r: dict) -> None:
+        (ex, ey, epsi), (tx, ty, tpsi) = r["est_position"], r["truth"]["walker_pose"]
+        worst[0] = max(worst[0], math.hypot(ex - tx, ey - ty))
+        worst[1] = max(worst[1], abs(math.remainder(epsi - tpsi, math.tau)))
+        cmds.append(r["wheel_cmd_mps"])
+
+    n = round(scenario.duration_s / cfg.dt_s)
+    run_loop(cfg, InMemoryBackend(cfg, scenario), ctl, n, log=None, keep_records=False, on_record=watch)
+    return cmds, worst[0], math.degrees(worst[1])
+
+
+def _estimator_errors(
+    scenario, cmds: list[list[float]], cmd_rate_hz: float, rate_hz: float, seconds: float
+) -> tuple[float, float]:
+    """The controller's estimator alone (encoder filter -> odometry -> pose Kalman filter, as in
+    ``Controller``) read at ``rate_hz`` on the simulated walker driven by a closed loop's wheel
+    commands: the same session's path, the estimator at a rate its closed loop is too costly for
+    here.  Worst position [m] and wrapped heading [deg] error over the first ``seconds``."""
+    cfg = trial_config(scenario, {"control": {"rate_hz": rate_hz}})
+    world = SimWorld(cfg, scenario)
+    kin = Kinematics(cfg.geometry)
+    odo = Odometry(kin, np.full(2, cfg.geometry.homed_caster_angle_rad))
+    enc = EncoderFilter(cfg.estimator, cfg.sensor, cfg.dt_s)
+    est = KalmanBank(cfg.estimator, cfg.dt_s)
+    sub = round(rate_hz / cmd_rate_hz)
+    pos = head = 0.0
+    meas = world.measure()
+    for cmd in cmds[: round(seconds * cmd_rate_hz)]:
+        for _ in range(sub):
+            ex, ey, epsi = est.update(odo.update4(*enc.update4(*meas.wheel_positions_m.tolist())))[:, 0].tolist()
+            tx, ty, tpsi = world.plant.pose_floats
+            pos, head = max(pos, math.hypot(ex - tx, ey - ty)), max(head, abs(math.remainder(epsi - tpsi, math.tau)))
+            world.advance(np.asarray(cmd), cfg.dt_s)
+            meas = world.measure()
+    return pos, math.degrees(head)
+
+
+@pytest.mark.parametrize("kind", ["u_turns", "turn_in_place"])
+def test_pose_error_bounds_on_u_turns_and_turning_in_place_at_100_hz_and_1_khz(kind):
+    """The bounds stated in docs/fall-prevention.md ("Estimator error bounds"): on a validation session
+    (seed 9001) of U-turns and one of turning in place, the pose estimate stays within 0.15 m and
+    6 degrees of the truth, closed loop at 100 Hz over the whole session (62-68 s) and with the
+    estimator read at 1 kHz over the first 30 s of that path (two U-turns).  The least-squares yaw
+    rate lost this U-turn session (125 degrees, 0.34 m at 100 Hz): its caster-angle weighting turned
+    the along-baseline inconsistency into yaw, which fed back through the caster angles
+    (kinematics.baseline_rotation); the start-of-interval caster angles then added a heading bias
+    (8.4 degrees; estimation.Odometry uses the mid-interval ones)."""
+    sc = _session(kind)
+    cmds, pos, head = _closed_loop(sc, 100.0)
+    assert pos < 0.15 and head < 6.0, (kind, 100, pos, head)
+    pos, head = _estimator_errors(sc, cmds, 100.0, 1000.0, 30.0)
+    assert pos < 0.15 and head < 6.0, (kind, 1000, pos, head)
 
 
 # -- support law ------------------------------------------------------------------------

@@ -24,7 +24,7 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from walker_qp.config import EstimatorConfig, SensorConfig
-from walker_qp.kinematics import CasterFrame, Kinematics
+from walker_qp.kinematics import CasterFrame, Kinematics, baseline_rotation
 
 Array = NDArray[np.float64]
 
@@ -338,11 +338,18 @@ class EncoderFilter:
         return self.bank.state[:, 1].copy() if self.enabled else np.zeros(4)
 
 
+#: Fixed-point steps for the mid-interval caster angles of :meth:`Odometry.update4` (each one
+#: shrinks the error by ~ the yaw change per cycle; two leave ~1e-8 rad at 0.6 rad/s and 100 Hz).
+MID_ANGLE_ITERATIONS = 2
+
+
 class Odometry:
     """Pose in the world from encoder wheel positions and the caster angles.
 
-    Each cycle the wheel displacements give the platform displacement by the
-    least-squares forward kinematics (:meth:`Kinematics.forward`); it is rotated
+    Each cycle the wheel displacements give the platform's translation by the
+    least-squares forward kinematics (:meth:`Kinematics.forward`) and its yaw
+    change by the turn of the pivot-to-pivot baseline
+    (:func:`walker_qp.kinematics.baseline_rotation`); the translation is rotated
     into the world at the mid-interval heading and summed.  The caster angles are
     propagated from the same displacements (:meth:`Kinematics.propagate_casters`).
     The least-squares residual is kept as a wheel-slip signal.
@@ -351,6 +358,8 @@ class Odometry:
     def __init__(self, kin: Kinematics, alphas0_rad: Array, pose0: Array | None = None) -> None:
         self.kin = kin
         self.frame: CasterFrame = kin.frame()
+        self._jw, self._baseline = kin.jw_rows, kin.baseline_m
+        self._d_inv = 1.0 / kin.geometry.wheel_separation_d_m
         self.pose = np.zeros(3)
         self.reset(alphas0_rad, pose0)
 
@@ -397,14 +406,24 @@ class Odometry:
             return self.pose
         d0, d1, d2, d3 = w0 - last[0], w1 - last[1], w2 - last[2], w3 - last[3]
         fr = self.frame  # T at the caster angles of the interval's start
-        dx, dy, dpsi = fr.forward(d0, d1, d2, d3)
-        t0, t1, t2, t3 = fr.inverse(dx, dy, dpsi)
+        dx, dy, dpsi_ls = fr.forward(d0, d1, d2, d3)
+        t0, t1, t2, t3 = fr.inverse(dx, dy, dpsi_ls)
         self.residual = (d0 - t0, d1 - t1, d2 - t2, d3 - t3)
+        a1, a2 = fr.alphas_rad
+        # the yaw from the baseline's turn, not the least-squares Omega (kinematics.baseline_rotation):
+        # the latter turns part of the along-baseline inconsistency into yaw, and a heading error then
+        # grows through the caster angles in U-turns (issue 11: 125 deg on a validation session).
+        # At the interval's mid caster angles: the start angles carry the last reading's error, which
+        # this interval's increment carries with the opposite sign, and their product is a heading bias.
+        jw, bl, dinv = self._jw, self._baseline, self._d_inv
+        h1, h2 = 0.5 * (d0 - d1) * dinv, 0.5 * (d2 - d3) * dinv
+        dpsi = baseline_rotation(a1, a2, d0, d1, d2, d3, jw, bl)
+        for _ in range(MID_ANGLE_ITERATIONS):
+            dpsi = baseline_rotation(a1 + h1 - 0.5 * dpsi, a2 + h2 - 0.5 * dpsi, d0, d1, d2, d3, jw, bl)
         x, y, psi = self.pose.tolist()
         psi_mid = psi + 0.5 * dpsi
         c, s = math.cos(psi_mid), math.sin(psi_mid)
         self.pose[:] = (x + (c * dx - s * dy), y + (s * dx + c * dy), psi + dpsi)
-        a1, a2 = self.frame.alphas_rad
         fr.set(*self.kin.caster_increments(a1, a2, d0, d1, d2, d3, dpsi))
         return self.pose
 

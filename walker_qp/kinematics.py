@@ -257,6 +257,41 @@ def caster_rate(v1: float, v2: float, wheel_separation_d_m: float, yaw_rate_rad_
     return (v1 - v2) / wheel_separation_d_m - yaw_rate_rad_s
 
 
+def baseline_rotation(
+    alpha1_rad: float,
+    alpha2_rad: float,
+    d0: float,
+    d1: float,
+    d2: float,
+    d3: float,
+    jw: tuple[float, ...],
+    baseline_m: tuple[float, float],
+) -> float:
+    """Platform yaw change [rad] from the turn of the pivot-to-pivot baseline (eqs 4.1-4.3).
+
+    Each pivot's displacement in the base frame is ``R(alpha_i) J_w [d_i1, d_i2]``
+    (eq 4.3 over one interval); a rigid platform turns the baseline ``b = r_2 - r_1``
+    by ``dpsi = (b x (dp_2 - dp_1)) / |b|^2``.  Only the relative displacement
+    *across* the baseline is a rotation: the component *along* it is the
+    rigid-body inconsistency (noise, slip, a wrong caster angle), and it is
+    dropped here.  The least-squares twist (:meth:`CasterFrame.forward`) instead
+    weights each pivot's axle direction ``(D/2S)^2`` times its rolling direction
+    (eq 4.4), so with the two casters turned differently (a U-turn at low speed)
+    part of that along-baseline inconsistency becomes yaw rate, and the heading
+    error then feeds back into itself through the caster angles (issue 11).
+    """
+    j00, j01, j10, j11 = jw
+    bx, by = baseline_m
+    # pivot displacements in the ASOC frames (eq 4.1), then in the base frame (eq 4.2)
+    lx1, ly1 = j00 * d0 + j01 * d1, j10 * d0 + j11 * d1
+    lx2, ly2 = j00 * d2 + j01 * d3, j10 * d2 + j11 * d3
+    c1, s1 = math.cos(alpha1_rad), math.sin(alpha1_rad)
+    c2, s2 = math.cos(alpha2_rad), math.sin(alpha2_rad)
+    ddx = (c2 * lx2 - s2 * ly2) - (c1 * lx1 - s1 * ly1)
+    ddy = (s2 * lx2 + c2 * ly2) - (s1 * lx1 + c1 * ly1)
+    return (bx * ddy - by * ddx) / (bx * bx + by * by)
+
+
 @dataclass
 class Kinematics:
     """Precomputed kinematics of one walker geometry.
@@ -281,6 +316,9 @@ class Kinematics:
         self.platform = platform_to_asoc_matrix(self.positions_in_base_m)
         self.jw_inv_rows = tuple(float(v) for v in self.jw_inv.ravel())
         self.platform_rows = tuple(float(v) for v in self.platform.ravel())
+        self.jw_rows = tuple(float(v) for v in self.jw.ravel())
+        b = self.positions_in_base_m[1] - self.positions_in_base_m[0]
+        self.baseline_m = (float(b[0]), float(b[1]))
 
     def frame(self) -> CasterFrame:
         """A preallocated :class:`CasterFrame` of this geometry (set its angles with ``set``)."""
@@ -321,6 +359,13 @@ class Kinematics:
             w - (t[3 * i] * u[0] + t[3 * i + 1] * u[1] + t[3 * i + 2] * u[2]) for i, w in enumerate((w0, w1, w2, w3))
         ]
         return np.array(u), np.array(res)
+
+    def yaw_change(self, alphas_rad: Array, wheel_displacements_m: Array) -> float:
+        """:func:`baseline_rotation` at these caster angles [rad]."""
+        d0, d1, d2, d3 = np.asarray(wheel_displacements_m, dtype=float).tolist()
+        return baseline_rotation(
+            float(alphas_rad[0]), float(alphas_rad[1]), d0, d1, d2, d3, self.jw_rows, self.baseline_m
+        )
 
     def caster_rates(self, wheel_speeds_mps: Array, yaw_rate_rad_s: float) -> Array:
         """Caster angle rates relative to the platform [rad/s].
