@@ -116,9 +116,8 @@ def _estimator_errors(
     here.  Worst position [m] and wrapped heading [deg] error over the first ``seconds``."""
     cfg = trial_config(scenario, {"control": {"rate_hz": rate_hz}})
     world = SimWorld(cfg, scenario)
-    kin = Kinematics(cfg.geometry)
-    odo = Odometry(kin, np.full(2, cfg.geometry.homed_caster_angle_rad))
-    enc = EncoderFilter(cfg.estimator, cfg.sensor, cfg.dt_s)
+    ctl = Controller(cfg, make_solver(cfg))  # its odometry (the caster reference window at this rate)
+    odo, enc = ctl.odometry, ctl.encoders
     est = KalmanBank(cfg.estimator, cfg.dt_s)
     sub = round(rate_hz / cmd_rate_hz)
     pos = head = 0.0
@@ -210,3 +209,43 @@ def test_backward_fall_of_a_brisk_walker_is_caught_when_the_stop_ends_under_the_
     old = trial_config(sc, {"tunnel": {"stop_under_torso": False}})
     r_old = run_population_trial(sc, "onset", 200.0, base=old)
     assert r_old["patient_fell"], r_old
+
+
+def _straight_walk_drift(window_s: float, seed: int, rate_hz: float = 100.0) -> float:
+    """Sideways error [m] of the encoder filter + odometry after 0.5 s at rest and 20 s at 0.6 m/s
+    straight ahead (the plant driven by the wheel speeds of that twist; the +-1 cm encoders)."""
+    from sim.plant import Sensors, WalkerPlant
+
+    dt = 1.0 / rate_hz
+    kin = Kinematics(CFG.geometry)
+    plant = WalkerPlant(kin, CFG.plant, 1e-3)
+    plant.reset(np.full(2, CFG.geometry.homed_caster_angle_rad))
+    sensors = Sensors(CFG.sensor, np.random.default_rng(seed))
+    cfg = dataclasses.replace(CFG.estimator, caster_reference_window_s=window_s)
+    odo = Odometry(
+        kin,
+        np.full(2, CFG.geometry.homed_caster_angle_rad),
+        reference_readings=max(1, round(window_s / dt)),
+        reference_tolerance_m=2.0 * math.sqrt(2.0) * CFG.sensor.encoder_accuracy_m,
+    )
+    enc = EncoderFilter(cfg, CFG.sensor, dt)
+    sub = round(dt / 1e-3)
+    for k in range(round(20.5 * rate_hz)):
+        odo.update4(*enc.update4(*sensors.encoders(plant.wheel_positions_m).tolist()))
+        cmd = kin.inverse(np.array([0.6 if k * dt >= 0.5 else 0.0, 0.0, 0.0]), plant.alphas_rad)
+        for _ in range(sub):
+            plant.step(cmd)
+    return abs(float(odo.pose[1] - plant.pose[1]))
+
+
+def test_the_caster_reference_window_removes_the_first_readings_sideways_drift():
+    """``estimator.caster_reference_window_s``: homed against the first reading alone, that reading's
+    noise stays in both caster angles and the odometry drifts sideways ~ distance x their error
+    (1.5 m over 32 m on a validation speed-changes session; here up to 0.60 m over 12 m); the mean
+    over the first 0.2 s (20 readings at 100 Hz: error / sqrt(20)) keeps 12 m of straight walking
+    within 0.12 m on every seed and lowers the worst drift at least 3x."""
+    seeds = range(1, 6)
+    first = [_straight_walk_drift(0.0, s) for s in seeds]
+    window = [_straight_walk_drift(0.2, s) for s in seeds]
+    assert max(window) < 0.12, window
+    assert max(first) > 3.0 * max(window), (first, window)

@@ -154,6 +154,18 @@ class EstimatorConfig:
         hi=1e8,
         lo_open=True,
     )
+    caster_reference_window_s: float = param(
+        0.0,
+        "s",
+        "> 0: the odometry's caster-angle reference is the mean wheel-pair difference over the readings of the "
+        "first window_s after homing, not the first reading alone (0, the default: the first reading; issue 11). "
+        "That reading's +-1 cm noise (section 3.3) puts a fixed 1-3 deg error on each ASOC's heading: a sideways "
+        "drift of up to ~5 % of the distance walked and a heading drift from their difference. 0.2 s (0.1/0.2/0.5 "
+        "compared on tuning seeds 101-103) removes it; not the default yet because one validation fall's support "
+        "law then rebounds at 0.050 m/s (docs/fall-prevention.md, estimator error bounds)",
+        lo=0.0,
+        hi=10.0,
+    )
     encoder_filter: bool = param(
         True,
         "-",

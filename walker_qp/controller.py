@@ -168,7 +168,13 @@ class Controller:
             noise=torso_noise(cfg.estimator, self.dt_s),
             h_rows=[h_torso, h_torso, np.array([1.0, 0.0, 0.0])],
         )
-        self.odometry = Odometry(self.kin, np.zeros(2))
+        self.odometry = Odometry(
+            self.kin,
+            np.zeros(2),
+            reference_readings=max(1, round(cfg.estimator.caster_reference_window_s / self.dt_s)),
+            # a wheel-pair difference 6 sigma (of a difference of two readings) off the mean: the caster turns
+            reference_tolerance_m=2.0 * math.sqrt(2.0) * cfg.sensor.encoder_accuracy_m,
+        )
         # the wheel readings are filtered before the odometry (estimation.EncoderFilter: raw noise through
         # the caster kinematics drifts the pose in proportion to the rate)
         self.encoders = EncoderFilter(cfg.estimator, cfg.sensor, self.dt_s)

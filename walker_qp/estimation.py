@@ -355,9 +355,18 @@ class Odometry:
     The least-squares residual is kept as a wheel-slip signal.
     """
 
-    def __init__(self, kin: Kinematics, alphas0_rad: Array, pose0: Array | None = None) -> None:
+    def __init__(
+        self,
+        kin: Kinematics,
+        alphas0_rad: Array,
+        pose0: Array | None = None,
+        reference_readings: int = 1,
+        reference_tolerance_m: float = math.inf,
+    ) -> None:
         self.kin = kin
         self.frame: CasterFrame = kin.frame()
+        self.reference_readings = max(1, int(reference_readings))
+        self.reference_tolerance_m = reference_tolerance_m
         self._jw, self._baseline = kin.jw_rows, kin.baseline_m
         self._d_inv = 1.0 / kin.geometry.wheel_separation_d_m
         self.pose = np.zeros(3)
@@ -372,6 +381,10 @@ class Odometry:
         )
         self.residual: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
         self.frame.set(a1, a2)
+        # the caster angles are homed against the wheel-pair differences of the first readings (their mean)
+        self._ref_n = 0 if self._last is None else self.reference_readings
+        self._ref = [0.0, 0.0]
+        self._shift: tuple[float, float] | None = None
 
     @property
     def alphas_rad(self) -> Array:
@@ -400,6 +413,8 @@ class Odometry:
 
     def update4(self, w0: float, w1: float, w2: float, w3: float) -> Array:
         """:meth:`update` with the four positions as floats (the controller's hot path)."""
+        if self._ref_n < self.reference_readings:
+            self._reference(w0 - w1, w2 - w3)
         last = self._last
         self._last = [w0, w1, w2, w3]
         if last is None:
@@ -424,8 +439,33 @@ class Odometry:
         psi_mid = psi + 0.5 * dpsi
         c, s = math.cos(psi_mid), math.sin(psi_mid)
         self.pose[:] = (x + (c * dx - s * dy), y + (s * dx + c * dy), psi + dpsi)
-        fr.set(*self.kin.caster_increments(a1, a2, d0, d1, d2, d3, dpsi))
+        n1, n2 = self.kin.caster_increments(a1, a2, d0, d1, d2, d3, dpsi)
+        if self._shift is not None:  # the homing reference moved (:meth:`_reference`)
+            n1, n2 = n1 - self._shift[0], n2 - self._shift[1]
+            self._shift = None
+        fr.set(n1, n2)
         return self.pose
+
+    def _reference(self, diff1_m: float, diff2_m: float) -> None:
+        """Average the homed wheel-pair differences ``w_i1 - w_i2`` over the first readings.
+
+        Each ASOC's world heading is its homed angle plus ``((w_1 - w_2) - ref) / D`` (eq 4.1,
+        summed), so an error in ``ref`` stays in the caster angle for good: the mean of the first
+        :attr:`reference_readings` differences replaces the first one alone, and the caster angles
+        move by the change of that mean.  A difference leaving the mean by more than
+        :attr:`reference_tolerance_m` is a caster turning: the reference is kept from there on.
+        """
+        n, r = self._ref_n, self._ref
+        if n == 0:
+            self._ref, self._ref_n = [diff1_m, diff2_m], 1
+            return
+        if abs(diff1_m - r[0]) > self.reference_tolerance_m or abs(diff2_m - r[1]) > self.reference_tolerance_m:
+            self._ref_n = self.reference_readings
+            return
+        m1, m2 = r[0] + (diff1_m - r[0]) / (n + 1), r[1] + (diff2_m - r[1]) / (n + 1)
+        inv_d = self._d_inv
+        self._shift = ((m1 - r[0]) * inv_d, (m2 - r[1]) * inv_d)  # taken off with this cycle's caster update
+        self._ref, self._ref_n = [m1, m2], n + 1
 
     @property
     def last_positions(self) -> list[float] | None:
