@@ -40,6 +40,7 @@ from sim.scenario import Scenario
 from sim.trials import trial_config
 from walker_qp.config import TriggerConfig
 from walker_qp.controller import Controller, make_solver
+from walker_qp.triggers import TriggerInputs
 from walker_qp.xcom import DIRECTIONS, XcomTrigger
 
 #: Threshold keys of :class:`TriggerConfig` per (feature, direction).
@@ -94,6 +95,33 @@ def record(job: tuple[Scenario, float]) -> dict[str, Any]:
     }
 
 
+_Z2 = np.zeros(2)
+
+
+def _recorded_inputs(
+    t: float,
+    dt: float,
+    torso_m: np.ndarray,
+    heading_rad: float,
+    walker_m: np.ndarray,
+    u: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> TriggerInputs:
+    """One recorded cycle as a trigger sees it (the raw torso reading; no Kalman estimates)."""
+    return TriggerInputs(
+        t,
+        dt,
+        _Z2,
+        _Z2,
+        _Z2,
+        0.0,
+        0.0,
+        u,
+        torso_reading_m=torso_m,
+        walker_heading_rad=heading_rad,
+        walker_position_m=walker_m,
+    )
+
+
 def features(rec: dict[str, Any], cfg: TriggerConfig | None = None) -> np.ndarray:
     """Replay :class:`XcomTrigger` (thresholds out of reach) on a recorded input stream.
 
@@ -104,24 +132,8 @@ def features(rec: dict[str, Any], cfg: TriggerConfig | None = None) -> np.ndarra
     tcfg = replace(base, **out_of_reach)
     trig = XcomTrigger(tcfg, rec["dt_s"])
     out = np.zeros((len(rec["inputs"]), 10))
-    from walker_qp.triggers import TriggerInputs
-
-    z2 = np.zeros(2)
     for k, (t, rx, ry, wx, wy, psi) in enumerate(rec["inputs"][:, :6]):
-        trig.update(
-            TriggerInputs(
-                t,
-                rec["dt_s"],
-                z2,
-                z2,
-                z2,
-                0.0,
-                0.0,
-                torso_reading_m=np.array([rx, ry]),
-                walker_heading_rad=psi,
-                walker_position_m=np.array([wx, wy]),
-            )
-        )
+        trig.update(_recorded_inputs(t, rec["dt_s"], np.array([rx, ry]), psi, np.array([wx, wy])))
         live = trig.comb_since is not None and t - trig.comb_since >= 2.0 * trig.clock.period_s
         out[k] = (t, *trig.xi_dev, *trig.xi_rel, *trig.xi_comb, *(tcfg.xcom_envelope_factor * trig.envelope), live)
     return out
@@ -202,32 +214,16 @@ def comb_replay(rec: dict[str, Any], cfg: TriggerConfig | None = None) -> dict[s
     the trigger was judging (period known, warmed up) at each grid sample, and the walking flag there.
     """
     from walker_qp.stride_comb import StrideCombTrigger
-    from walker_qp.triggers import TriggerInputs
 
     base = cfg or TriggerConfig()
     out_of_reach: dict[str, Any] = {k: OUT_OF_REACH_M for k in set(COMB_KEYS.values())}
     tcfg = replace(base, **out_of_reach)
     trig = StrideCombTrigger(tcfg, rec["dt_s"])
-    z2 = np.zeros(2)
     t_out, r_out, f_out, live_out, walk_out = [], [], [], [], []
     last = -1
     for row, walking in zip(rec["inputs"], rec["walking"], strict=True):
         u = (float(row[6]), float(row[7]), 0.0) if row.shape[0] > 7 else (0.0, 0.0, 0.0)
-        trig.update(
-            TriggerInputs(
-                row[0],
-                rec["dt_s"],
-                z2,
-                z2,
-                z2,
-                0.0,
-                0.0,
-                u,
-                torso_reading_m=row[1:3],
-                walker_heading_rad=float(row[5]),
-                walker_position_m=row[3:5],
-            )
-        )
+        trig.update(_recorded_inputs(row[0], rec["dt_s"], row[1:3], float(row[5]), row[3:5], u))
         if trig.count != last:  # a new grid sample
             last = trig.count
             t_out.append(row[0])
