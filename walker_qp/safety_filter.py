@@ -513,6 +513,25 @@ class FilterStats:
         d[key] = d.get(key, 0) + 1
 
 
+def rate_limited_step(u_prev: Array, target: Array, step_mps: float, lever_m: float) -> Array:
+    """The move from ``u_prev`` towards ``target`` within the deceleration bound [m/s, m/s, rad/s].
+
+    ``|du_xy| <= step_mps`` (the direction kept) and ``|dOmega| <= step_mps / lever_m`` (the ASOC
+    lever ``l'`` turns the yaw rate into m/s); a non-finite ``u_prev`` or ``target`` counts as rest.
+    One home for the QP fallback (:meth:`SafetyFilter.fallback`) and the safe stop
+    (:func:`walker_qp.stop.decel_step`).
+    """
+    cand = target if np.all(np.isfinite(target)) else np.zeros(3)
+    prev = u_prev if np.all(np.isfinite(u_prev)) else np.zeros(3)
+    d = cand - prev
+    n = float(np.hypot(d[0], d[1]))
+    if n > step_mps:
+        d[:2] *= step_mps / n
+    lever = max(lever_m, 1e-3)
+    d[2] = float(np.clip(d[2], -step_mps / lever, step_mps / lever))
+    return prev + d
+
+
 class SafetyFilter:
     """QP safety filter with a checked result, a certified second solver and a safe fallback.
 
@@ -553,15 +572,7 @@ class SafetyFilter:
 
     def fallback(self, candidate: Array, u_prev: Array) -> Array:
         """Rate-limited move from ``u_prev`` towards ``candidate`` (deceleration bound)."""
-        cand = candidate if np.all(np.isfinite(candidate)) else np.zeros(3)
-        prev = u_prev if np.all(np.isfinite(u_prev)) else np.zeros(3)
-        d = cand - prev
-        n = float(np.hypot(d[0], d[1]))
-        if n > self.decel_step:
-            d[:2] *= self.decel_step / n
-        lever = max(self.cfg.geometry.asoc_distance_l_m, 1e-3)
-        d[2] = float(np.clip(d[2], -self.decel_step / lever, self.decel_step / lever))
-        return prev + d
+        return rate_limited_step(u_prev, candidate, self.decel_step, self.cfg.geometry.asoc_distance_l_m)
 
     def _judge(self, backend: Backend, problem: Problem, budget_s: float, res: FilterResult) -> tuple[Any, str]:
         """Solve with ``backend`` and check the answer: ``(solution or None, rejection reason or '')``."""

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 
 import solvers
 from solvers import INF, Backend, Problem
-from walker_qp.safety_filter import GUARD_MARGIN, scale_into, wheel_box
+from walker_qp.safety_filter import GUARD_MARGIN, rate_limited_step, scale_into, wheel_box
 
 Array = NDArray[np.float64]
 
@@ -43,22 +43,19 @@ DISC_SIDES = 32
 #: Relative margin the stop problem keeps inside both bounds, so a solver's primal tolerance (1e-9
 #: absolute for DAQP here) never puts the answer outside them.
 STOP_MARGIN = 1e-7
+#: The twist at rest (read only).
+_REST = np.zeros(3)
+_REST.flags.writeable = False
 
 
 def decel_step(u_prev: Array, step_mps: float, lever_m: float) -> Array:
     """The rate-limited move from ``u_prev`` towards rest: ``|du_xy| <= step``, ``|dOmega| <= step / lever``.
 
-    The point of the deceleration set nearest to rest (in the metric ``|u_xy|^2 + (lever Omega)^2``);
-    the same arithmetic as :meth:`walker_qp.safety_filter.SafetyFilter.fallback` towards 0, so a stop
-    that never meets the box's edge is bit for bit what it was.
+    The point of the deceleration set nearest to rest (in the metric ``|u_xy|^2 + (lever Omega)^2``):
+    :func:`walker_qp.safety_filter.rate_limited_step` towards 0, the fallback's own arithmetic, so a
+    stop that never meets the box's edge is bit for bit what it was.
     """
-    p = u_prev if np.all(np.isfinite(u_prev)) else np.zeros(3)
-    d = -p
-    n = float(np.hypot(d[0], d[1]))
-    if n > step_mps:
-        d[:2] *= step_mps / n
-    d[2] = float(np.clip(d[2], -step_mps / lever_m, step_mps / lever_m))
-    return p + d
+    return rate_limited_step(u_prev, _REST, step_mps, lever_m)
 
 
 def within_decel(u: Array, u_prev: Array, step_mps: float, lever_m: float) -> bool:
