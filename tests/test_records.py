@@ -140,6 +140,26 @@ def test_stop_signals_ramp_to_rest_then_write_the_summary(tmp_path: Path):
         assert np.all(dv <= SLOW.control.decel_mps2 * SLOW.dt_s * (1 + 1e-9))  # the deceleration bound
 
 
+def test_the_command_line_keeps_its_stop_handlers_to_the_end():
+    """A signal after the stop ramp (while the summary is written, or at interpreter exit) is counted:
+    the command line leaves its handlers installed; in-process callers get theirs back."""
+    before = {s: signal.getsignal(s) for s in run_mod.STOP_SIGNALS}
+    try:
+        req = run_mod.StopRequest()
+        with run_mod.stop_signals(req):
+            assert signal.getsignal(signal.SIGHUP) == req.handle
+        assert {s: signal.getsignal(s) for s in run_mod.STOP_SIGNALS} == before
+        cli = run_mod.StopRequest()
+        with run_mod.stop_signals(cli, restore=False):
+            pass
+        assert all(signal.getsignal(s) == cli.handle for s in run_mod.STOP_SIGNALS)
+        os.kill(os.getpid(), signal.SIGHUP)  # after the block: counted, not the default action
+        assert cli.count == 1 and cli.name == "SIGHUP"
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)
+
+
 def test_sigterm_on_the_can_backend_sends_the_stop_frames(tmp_path: Path):
     p, log = start(tmp_path, "--realtime", "--duration", "60")
     wait_for_cycles(p, log, 40)
