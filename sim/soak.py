@@ -353,7 +353,7 @@ def soak(
         tmp = tempfile.TemporaryDirectory(prefix="soak-")
         log_path = Path(tmp.name) / "soak.mcap"
     t0 = time.perf_counter()
-    log = CycleLogWriter(log_path)
+    log = CycleLogWriter(log_path, rate_hz=cfg.control.rate_hz, realtime=False)  # simulated time: no record lost
     log.write_config(cfg)
     try:
         _, timing = run_loop(cfg, backend, controller, n, log, keep_records=False, stats=stats, progress=progress)

@@ -17,9 +17,11 @@ import os
 import random
 import resource
 import signal
+import struct
 import subprocess
 import sys
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +35,7 @@ from walker_qp.cyclelog import (
     SUMMARY_TOPIC,
     CycleLogWriter,
     ReadReport,
+    loss_bound_records,
     read_cycles,
     read_messages,
 )
@@ -225,7 +228,7 @@ def test_power_cut_at_any_byte_reads_a_prefix(tmp_path: Path, capsys: pytest.Cap
 
 
 def test_slow_disk_counts_drops_and_never_blocks_the_caller(tmp_path: Path):
-    w = CycleLogWriter(tmp_path / "slow.mcap", queue_size=8, fsync=False)
+    w = CycleLogWriter(tmp_path / "slow.mcap", realtime=True, queue_size=8, fsync=False)
     sink_s = 0.01
     real = w._w.add_message
 
@@ -239,11 +242,107 @@ def test_slow_disk_counts_drops_and_never_blocks_the_caller(tmp_path: Path):
         t0 = time.perf_counter()
         w.write(CYCLE_TOPIC, i * 0.005, {"cycle": i})
         times.append(time.perf_counter() - t0)
+    t_end = time.monotonic() + 10.0
+    while not w._q.empty() and time.monotonic() < t_end:  # the sink catches up, then one more record
+        time.sleep(sink_s)
+    assert w.write(CYCLE_TOPIC, 1.0, {"cycle": 200})
     w.close()
     st = w.stats()
-    assert st["log_dropped"] > 100 and st["log_messages_written"] + st["log_dropped"] == 200
+    assert st["log_dropped"] > 100 and st["log_messages_written"] + st["log_dropped"] == 201
     assert max(times) < 0.2 * sink_s  # each write returned long before the sink could take it
-    assert len(read_cycles(tmp_path / "slow.mcap")) == st["log_messages_written"]
+    rep = ReadReport()
+    cycles = read_cycles(tmp_path / "slow.mcap", rep)
+    assert len(cycles) == st["log_messages_written"] and st["log_queue_peak"] <= 8
+    # the MCAP sequence number is the record's place among the offered ones: every drop is a visible gap
+    assert rep.missing == st["log_dropped"] and cycles[-1]["cycle"] == 200
+
+
+def _slow_sink(w: CycleLogWriter, sink_s: float) -> None:
+    real = w._w.add_message
+
+    def slow(*a, **k):
+        time.sleep(sink_s)  # a disk (or a loaded machine) slower than the loop
+        return real(*a, **k)
+
+    w._w.add_message = slow  # type: ignore[method-assign]
+
+
+def test_simulated_time_waits_for_a_slow_writer_loses_nothing_and_holds_a_bounded_backlog(tmp_path: Path):
+    """Not real time (sim, soak, replay): a full queue waits for the writer, so no record is lost, and
+    the backlog (the memory a writer that falls behind holds) is the loss bound's, not the run's length.
+
+    Before, a fixed 8192-record queue held every record a slow writer had not taken yet (3870 in a
+    1 h soak, +17-25 MB RSS) and the loss bound held only while the writer kept up."""
+    rate_hz = 200.0
+    w = CycleLogWriter(tmp_path / "sim.mcap", rate_hz=rate_hz, realtime=False, fsync=False)
+    assert w.capacity == 10 and w.chunk_records == 10  # 50 ms + 50 ms of cycles at 200 Hz
+    _slow_sink(w, 0.001)
+    n, width = 300, 500
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        for i in range(n):  # a fresh ~16 kB record each cycle, dropped by the caller at once
+            w.write(CYCLE_TOPIC, i / rate_hz, {"cycle": i, "x": [i + 0.5] * width})
+        peak = tracemalloc.get_traced_memory()[1] - base
+    finally:
+        tracemalloc.stop()
+    w.close()
+    st = w.stats()
+    assert st["log_dropped"] == 0 and st["log_lost"] == 0 and st["log_messages_written"] == n
+    assert st["log_queue_peak"] <= w.capacity and st["log_wait_s"] > 0  # the caller waited, and only it
+    rep = ReadReport()
+    cycles = read_cycles(tmp_path / "sim.mcap", rep)
+    assert consecutive(cycles) and len(cycles) == n and rep.missing == 0 and rep.complete
+    record_bytes = width * 32  # one float object + its list slot
+    assert peak < 4 * (w.capacity + w.chunk_records) * record_bytes, f"{peak / 1e6:.1f} MB traced"
+
+
+_KILL_CHILD = """
+import mmap, struct, sys, time
+from walker_qp.cyclelog import CYCLE_TOPIC, CycleLogWriter
+path, counter, rate_hz = sys.argv[1], sys.argv[2], float(sys.argv[3])
+w = CycleLogWriter(path, rate_hz=rate_hz, realtime=False, fsync=False)
+real = w._w.add_message
+def slow(*a, **k):  # the writer always behind: the queue stays full
+    time.sleep(0.002)
+    return real(*a, **k)
+w._w.add_message = slow
+with open(counter, "r+b") as f:
+    m = mmap.mmap(f.fileno(), 8)
+    i = 0
+    while True:
+        w.write(CYCLE_TOPIC, i / rate_hz, {"cycle": i, "pad": [0.25] * 50})
+        i += 1
+        m[:8] = struct.pack("<q", i)  # records offered and returned so far
+"""
+
+
+@pytest.mark.parametrize("rate_hz", [200.0, 1000.0])
+def test_sigkill_of_a_writer_that_is_behind_loses_at_most_the_bound(tmp_path: Path, rate_hz: float):
+    """SIGKILL while the writer is behind (sink slower than the loop, as on a loaded machine): what
+    the file lacks is at most the queue plus one chunk, 100 ms of cycles at the control rate.
+    Before, the backlog grew with the run (up to 8192 records) and the kill took all of it."""
+    log, counter = tmp_path / "k.mcap", tmp_path / "offered"
+    counter.write_bytes(bytes(8))
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-c", _KILL_CHILD, str(log), str(counter), str(rate_hz)], env=env,
+                         stderr=subprocess.PIPE)
+    bound = loss_bound_records(rate_hz)
+    assert bound == round(0.1 * rate_hz)
+    t_end = time.monotonic() + 60.0
+    while struct.unpack("<q", counter.read_bytes())[0] < 3 * bound:
+        assert p.poll() is None and time.monotonic() < t_end, p.communicate()
+        time.sleep(0.02)
+    time.sleep(RNG.uniform(0.1, 0.6))
+    p.send_signal(signal.SIGKILL)
+    p.wait(30)
+    offered = struct.unpack("<q", counter.read_bytes())[0]
+    rep = ReadReport()
+    cycles = read_cycles(log, rep)
+    assert not rep.complete and consecutive(cycles) and rep.missing == 0
+    lost = offered - len(cycles)
+    print(f"{rate_hz:.0f} Hz: {offered} offered, {len(cycles)} readable after SIGKILL, lost {lost} (bound {bound})")
+    assert 0 <= lost <= bound
 
 
 def test_disk_error_in_the_writer_is_counted_never_raised(tmp_path: Path):

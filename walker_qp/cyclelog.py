@@ -10,20 +10,45 @@ Channels:
 * ``/walker/config``: the configuration, once, at the start.
 
 Off the control thread
-    :meth:`CycleLogWriter.write` only puts the record on a bounded queue
-    (``put_nowait``); a writer thread encodes JSON, compresses and writes.  A full
-    queue drops the record and counts it (``dropped``): the loop never blocks on
-    the disk.
+    :meth:`CycleLogWriter.write` only puts the record on a bounded queue; a writer
+    thread encodes JSON (orjson: a C encoder, about 12x ``json.dumps`` on a cycle
+    record, so the writer holds the GIL for microseconds, not the ~85 us of
+    ``json.dumps`` that delayed the control thread), compresses and writes.
 
-What survives a crash (the log-loss bound)
-    The writer closes the current MCAP chunk, flushes and ``fsync``\\ s the file at
-    least every ``flush_period_s`` (default 50 ms of wall time), so a SIGKILL, an
-    OOM kill or a power cut loses at most the records of the last flush period
-    plus what is still queued (the backlog, normally under one cycle; its peak
-    is reported as ``queue_peak``).  At 200 Hz in real time that is <= 10 cycles
-    (50 ms); the kill-and-read test measures it.  :func:`read_messages` reads
-    such a cut file with the mcap library's own linear :class:`StreamReader`
-    (CRCs checked), stopping at the last complete chunk.
+The queue's capacity comes from the log-loss bound
+    The records a crash can take are the ones still queued plus the ones in the open
+    MCAP chunk.  Both are bounded in *cycles*: the queue holds at most
+    ``backlog_s`` of cycles at the control rate (:data:`BACKLOG_S`, 50 ms: 10 records at
+    200 Hz, 50 at 1 kHz) and the writer closes, writes and flushes its chunk once it
+    holds ``flush_period_s`` of cycles or has been open ``flush_period_s`` of wall time
+    (:data:`FLUSH_PERIOD_S`, 50 ms), whichever comes first.  So a SIGKILL or an OOM
+    kill loses at most ``backlog_s + flush_period_s`` = **100 ms of cycles** whatever
+    the load, and the writer's memory is bounded by the same records (RSS flat: before,
+    a fixed 8192-record queue let a writer that fell behind hold up to 3870 records,
+    +17-25 MB in a 1 h soak, and the loss bound held only while it kept up).
+
+What a full queue does depends on the clock
+    * ``realtime=True`` (the loop is paced by the wall clock; a walker on hardware): the
+      record is dropped and counted (``dropped``); the loop never waits for the disk.
+    * ``realtime=False`` (simulated time: ``run`` without ``--realtime``, trials, soak,
+      replay, evaluation): the loop waits for the writer, so no record is lost; waiting
+      costs only wall time (``wait_s``).  A writer stalled for
+      :data:`STALL_TIMEOUT_S` (a hung disk) is not waited for again: records are
+      dropped and counted until it takes one, so a simulation never hangs on its log.
+
+    Every record gets the MCAP ``sequence`` number of its place among the offered
+    records (dropped and lost ones included), so a gap in a file, a crash-cut one
+    too, shows where records are missing (:attr:`ReadReport.missing`).
+
+What survives a power cut
+    After each chunk it writes, the writer ``fsync``\\ s the file if the last fsync is
+    ``flush_period_s`` old (in real time, every chunk: ~every 50 ms); a file with
+    un-synced data is synced within ``flush_period_s`` of wall time.  In real time a
+    power cut therefore loses about the same 100 ms; in simulated time the
+    un-synced part is at most 50 ms of the writer's *wall* time (a simulation is
+    re-run from its seed).  :func:`read_messages` reads a cut file with the mcap
+    library's own linear :class:`StreamReader` (CRCs checked), stopping at the last
+    complete chunk.
 
 Disk errors
     An ``OSError`` in the writer (disk full, file-size limit, I/O error) stops
@@ -52,11 +77,13 @@ from pathlib import Path
 from struct import error as struct_error
 from typing import IO, Any
 
+import orjson
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
+from walker_qp.config import ControlConfig
 from walker_qp.errors import LogError
 from walker_qp.log import logger
 
@@ -64,12 +91,27 @@ CYCLE_TOPIC = "/walker/cycle"
 SUMMARY_TOPIC = "/walker/summary"
 CONFIG_TOPIC = "/walker/config"
 
-#: Longest wall time between two chunk flushes + fsync [s]: the crash-loss bound of the log.
+#: Longest a chunk stays open, in wall time and in cycles at the control rate [s] (half the loss bound).
 FLUSH_PERIOD_S = 0.05
-#: Records the queue holds before it drops (8 s at 1 kHz of backlog: only a stalled disk fills it).
-QUEUE_SIZE = 8192
+#: Longest backlog the queue holds, in cycles at the control rate [s] (the other half of the loss bound).
+BACKLOG_S = 0.05
+#: Longest a simulated-time run waits for a stalled writer before it drops records instead [s].
+STALL_TIMEOUT_S = 10.0
 #: Longest a close waits for the writer to drain [s] (a stalled disk must not hold the exit).
 CLOSE_TIMEOUT_S = 10.0
+
+
+def loss_bound_records(rate_hz: float, backlog_s: float = BACKLOG_S, flush_period_s: float = FLUSH_PERIOD_S) -> int:
+    """Most records a SIGKILL can take from the log: the queue's capacity plus a full chunk."""
+    return _records(backlog_s, rate_hz) + _records(flush_period_s, rate_hz)
+
+
+def _records(span_s: float, rate_hz: float) -> int:
+    """Cycles in ``span_s`` at ``rate_hz`` (at least one)."""
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
+    return max(1, math.floor(span_s * rate_hz + 1e-9))
+
 
 _OBJECT_SCHEMA = {"type": "object", "additionalProperties": True}
 CYCLE_SCHEMA = {
@@ -102,9 +144,25 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
+
+
+def encode(obj: Any) -> bytes:
+    """Strict JSON bytes (non-finite numbers become ``null``), encoded by orjson.
+
+    orjson writes NaN and infinities as ``null`` (as :func:`_clean` does), numpy arrays and
+    scalars natively; what it refuses (an integer beyond 64 bits, a non-string key it cannot
+    convert) goes through the standard library the same way, so no record is unencodable.
+    """
+    try:
+        return orjson.dumps(obj, default=_default, option=_ORJSON_OPTIONS)
+    except TypeError:  # orjson.JSONEncodeError is a TypeError
+        return json.dumps(_clean(obj), separators=(",", ":"), allow_nan=False, default=_default).encode()
+
+
 def dumps(obj: Any) -> str:
-    """Strict JSON (no bare ``NaN``/``Infinity``: non-finite numbers become ``null``)."""
-    return json.dumps(_clean(obj), separators=(",", ":"), allow_nan=False, default=_default)
+    """Strict JSON text (no bare ``NaN``/``Infinity``: non-finite numbers become ``null``)."""
+    return encode(obj).decode()
 
 
 def _default(obj: Any) -> Any:
@@ -118,20 +176,30 @@ def _default(obj: Any) -> Any:
 
 
 class CycleLogWriter:
-    """Append-only MCAP cycle log, written by its own thread (never blocks the caller).
+    """Append-only MCAP cycle log, written by its own thread from a queue bounded by the loss bound.
 
     Parameters
     ----------
     path
         Output file (parent folders are created).
+    rate_hz
+        Control rate [Hz]: sizes the queue (``backlog_s`` of cycles) and the chunks
+        (``flush_period_s`` of cycles); default ``control.rate_hz``'s default.
+    realtime
+        True (a loop paced by the wall clock must say so): a full queue drops and counts the
+        record, the caller never waits.  False (default, simulated time): the caller waits
+        for the writer, no record is lost.
     chunk_size
-        Uncompressed bytes per MCAP chunk at most (a chunk also closes every ``flush_period_s``).
+        Uncompressed bytes per MCAP chunk at most (a chunk also closes at ``flush_period_s``
+        of cycles or of wall time).
     flush_period_s
-        Longest wall time between flush + fsync [s] (:data:`FLUSH_PERIOD_S`).
+        Longest a chunk stays open [s] (:data:`FLUSH_PERIOD_S`), in cycles and in wall time.
+    backlog_s
+        Queue capacity in time of cycles [s] (:data:`BACKLOG_S`).
     queue_size
-        Records queued at most; more are dropped and counted.
+        Capacity in records instead of ``backlog_s`` (tests).
     fsync
-        ``os.fsync`` after each flush (survives a power cut, not only a process kill).
+        ``os.fsync`` after chunk writes (survives a power cut, not only a process kill).
 
     Raises
     ------
@@ -142,12 +210,21 @@ class CycleLogWriter:
     def __init__(
         self,
         path: str | Path,
+        *,
+        rate_hz: float | None = None,
+        realtime: bool = False,
         chunk_size: int = 256 * 1024,
         flush_period_s: float = FLUSH_PERIOD_S,
-        queue_size: int = QUEUE_SIZE,
+        backlog_s: float = BACKLOG_S,
+        queue_size: int | None = None,
         fsync: bool = True,
     ) -> None:
         self.path = Path(path)
+        rate_hz = ControlConfig().rate_hz if rate_hz is None else rate_hz
+        self.rate_hz = rate_hz
+        self.realtime = bool(realtime)
+        self.capacity = queue_size if queue_size is not None else _records(backlog_s, rate_hz)
+        self.chunk_records = _records(flush_period_s, rate_hz)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._f: IO[bytes] = open(self.path, "wb")
@@ -174,12 +251,14 @@ class CycleLogWriter:
             raise LogError(f"cannot write cycle log {self.path}: {e.strerror or e}") from e
         self.flush_period_s = flush_period_s
         self.fsync = fsync
-        self._q: queue.Queue[tuple[str, float, Any] | None] = queue.Queue(maxsize=queue_size)
-        self._seq = 0
+        self._q: queue.Queue[tuple[int, str, float, Any] | None] = queue.Queue(maxsize=self.capacity)
+        self._offered = 0  # the next record's sequence number (its place among all offered records)
+        self._stalled = False  # simulated time: the writer did not take a record for STALL_TIMEOUT_S
         self.written = 0
-        self.dropped = 0  # queue full: the loop went on without waiting
+        self.dropped = 0  # queue full: the loop went on without waiting (real time, or a stalled writer)
         self.lost = 0  # queued or offered after a disk error
         self.queue_peak = 0
+        self.wait_s = 0.0  # simulated time: wall time the caller waited for the writer
         self.error: str | None = None
         self.closed = False
         self._thread = threading.Thread(target=self._run, name="cyclelog", daemon=True)
@@ -187,21 +266,43 @@ class CycleLogWriter:
 
     # -- the control thread's side ------------------------------------------------------------------
     def write(self, topic: str, t_s: float, message: dict[str, Any]) -> bool:
-        """Queue one JSON message stamped ``t_s`` [s]; never blocks.
+        """Queue one JSON message stamped ``t_s`` [s].
+
+        In real time it never blocks (a full queue drops the record); in simulated time it
+        waits for room (at most :data:`STALL_TIMEOUT_S`, then drops while the writer stalls).
 
         Returns
         -------
         bool
-            False if the record was dropped (queue full) or logging has stopped on an error.
+            False if the record was dropped or logging has stopped (an error, or closed).
         """
+        seq = self._offered
+        self._offered += 1
         if self.error is not None or self.closed:
             self.lost += 1
             return False
+        item = (seq, topic, t_s, message)
         try:
-            self._q.put_nowait((topic, t_s, message))
+            self._q.put_nowait(item)
         except queue.Full:
-            self.dropped += 1
-            return False
+            if self.realtime or self._stalled:
+                self.dropped += 1
+                return False
+            t0 = time.perf_counter()
+            try:
+                self._q.put(item, timeout=STALL_TIMEOUT_S)
+            except queue.Full:
+                self._stalled = True
+                self.dropped += 1
+                logger.error(
+                    "cycle log: the writer took no record for %.0f s (disk stalled?); records are dropped "
+                    "and counted until it does",
+                    STALL_TIMEOUT_S,
+                )
+                return False
+            finally:
+                self.wait_s += time.perf_counter() - t0
+        self._stalled = False
         n = self._q.qsize()
         if n > self.queue_peak:
             self.queue_peak = n
@@ -217,20 +318,28 @@ class CycleLogWriter:
             "log_dropped": self.dropped,
             "log_lost": self.lost,
             "log_queue_peak": self.queue_peak,
+            "log_queue_capacity": self.capacity,
+            "log_wait_s": round(self.wait_s, 3),
             "log_error": self.error,
         }
 
     # -- the writer thread ------------------------------------------------------------------------------
     def _run(self) -> None:
-        last_flush = time.monotonic()
-        dirty = False
+        in_chunk = 0  # records in the open chunk
+        chunk_t0 = 0.0  # when the open chunk got its first record (wall, monotonic)
+        synced_t = time.monotonic()  # last fsync
+        unsynced = False  # chunks written since the last fsync
         while True:
-            timeout = max(0.0, self.flush_period_s - (time.monotonic() - last_flush)) if dirty else None
+            due = math.inf
+            if in_chunk:
+                due = chunk_t0 + self.flush_period_s
+            if unsynced:
+                due = min(due, synced_t + self.flush_period_s)
             item: tuple[Any, ...] | None
             try:
-                item = self._q.get(timeout=timeout)
+                item = self._q.get(timeout=None if due == math.inf else max(0.0, due - time.monotonic()))
             except queue.Empty:
-                item = ()  # flush time
+                item = ()  # a chunk or an fsync is due
             if item is None:
                 break
             if self.error is not None:
@@ -239,21 +348,24 @@ class CycleLogWriter:
                 continue
             try:
                 if item:
-                    topic, t_s, message = item
+                    seq, topic, t_s, message = item
                     ns = int(max(t_s, 0.0) * 1e9) if math.isfinite(t_s) else 0
                     self._w.add_message(
-                        self._channels[topic],
-                        log_time=ns,
-                        data=dumps(message).encode(),
-                        publish_time=ns,
-                        sequence=self._seq,
+                        self._channels[topic], log_time=ns, data=encode(message), publish_time=ns, sequence=seq
                     )
-                    self._seq += 1
                     self.written += 1
-                    dirty = True
-                if dirty and time.monotonic() - last_flush >= self.flush_period_s:
+                    if not in_chunk:
+                        chunk_t0 = time.monotonic()
+                    in_chunk += 1
+                now = time.monotonic()
+                if in_chunk and (in_chunk >= self.chunk_records or now - chunk_t0 >= self.flush_period_s):
                     self._flush()
-                    last_flush, dirty = time.monotonic(), False
+                    in_chunk, unsynced = 0, True
+                if unsynced and self.fsync and (self.realtime or now - synced_t >= self.flush_period_s):
+                    os.fsync(self._f.fileno())
+                    synced_t, unsynced = time.monotonic(), False
+                elif not self.fsync:
+                    unsynced = False
             except OSError as e:
                 self._fail(e)
             except Exception as e:  # an unencodable record: counted, never fatal
@@ -261,13 +373,12 @@ class CycleLogWriter:
                 logger.warning("cycle log: record not written (%s: %s)", type(e).__name__, e)
 
     def _flush(self) -> None:
+        """Close the chunk and hand it to the OS (what a process kill cannot take)."""
         self._w.flush()
         # chunk indexes are not written (IndexType.NONE) but the writer keeps them: drop them (flat memory)
         indices = getattr(self._w, "_Writer__chunk_indices", None)
         if isinstance(indices, list):
             indices.clear()
-        if self.fsync:
-            os.fsync(self._f.fileno())
 
     def _fail(self, e: OSError) -> None:
         self.error = f"{self.path}: {e.strerror or e}"
@@ -317,6 +428,8 @@ class ReadReport:
     messages: int = 0
     complete: bool = False
     stopped_by: str = ""
+    #: Sequence numbers absent between the file's messages (records dropped or lost before the disk).
+    missing: int = 0
 
 
 def read_messages(
@@ -344,6 +457,7 @@ def read_messages(
         wanted: set[int] = set()
         it = reader.records
         seen = 0
+        last_seq = -1
         while True:
             try:
                 rec = next(it)
@@ -366,9 +480,21 @@ def read_messages(
             if isinstance(rec, Channel):
                 if rec.topic == topic:
                     wanted.add(rec.id)
-            elif isinstance(rec, Message) and rec.channel_id in wanted:
-                rep.messages += 1
-                yield json.loads(rec.data)
+            elif isinstance(rec, Message):
+                if rec.sequence > last_seq + 1:
+                    rep.missing += rec.sequence - last_seq - 1
+                last_seq = max(last_seq, rec.sequence)
+                if rec.channel_id in wanted:
+                    rep.messages += 1
+                    yield _decode(rec.data)
+
+
+def _decode(data: bytes) -> Any:
+    """One message's JSON (orjson; the standard library for what orjson refuses, e.g. a 100-digit integer)."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
 
 
 def read_cycles(path: str | Path, report: ReadReport | None = None) -> list[dict[str, Any]]:

@@ -337,7 +337,9 @@ def run(args: argparse.Namespace, stop: StopRequest | None = None) -> RunResult:
     n_cycles = round(duration / cfg.dt_s)
     controller = Controller(cfg, make_solver(cfg))
     log_path = args.log or Path("runs") / f"walker-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
-    log = CycleLogWriter(log_path)  # before the backend: an unwritable log is an error before anything moves
+    # before the backend: an unwritable log is an error before anything moves.  In real time a full log
+    # queue drops (the loop never waits for the disk); in simulated time the loop waits (nothing lost).
+    log = CycleLogWriter(log_path, rate_hz=cfg.control.rate_hz, realtime=bool(args.realtime))
     try:
         backend = make_backend(args, cfg, scenario)
     except BaseException:
