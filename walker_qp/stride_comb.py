@@ -182,7 +182,7 @@ class StrideCombTrigger:
         self._ints = np.zeros(3, dtype=np.int64)
         self._floats = np.zeros(3)
         self.bin = -1
-        self.acc = np.zeros(3)  # sum of (x, y, heading) over the current grid interval
+        self.acc = [0.0, 0.0, 0.0]  # sum of (x, y, heading) over the current grid interval (floats)
         self.acc_n = 0
         self.state = np.zeros((2, 2))  # (x, y) rows: filtered position, velocity
         self.u_prev: Array | None = None
@@ -281,22 +281,32 @@ class StrideCombTrigger:
         heading = inp.walker_heading_rad if inp.walker_heading_rad is not None else inp.heading_rad
         b = math.floor(float(inp.t_s) / self.grid_s + 1e-9)
         fired = False
-        if self.bin >= 0 and b != self.bin and self.acc_n > 0:
-            m = self.acc / self.acc_n
-            fired = self._grid_sample(m[:2], float(m[2]))
-            self.acc[:] = 0.0
-            self.acc_n = 0
-        elif self.bin >= 0 and b != self.bin:
-            self.fired_axis = ""
+        bin_ = self.bin
+        if bin_ >= 0 and b != bin_:
+            n = self.acc_n
+            if n > 0:
+                # the interval's mean: the same divisions numpy's ``acc / n`` makes, in floats
+                ax, ay, ah = self.acc
+                fired = self._grid_sample(np.array((ax / n, ay / n)), ah / n)
+                self.acc = [0.0, 0.0, 0.0]
+                self.acc_n = 0
+            else:
+                self.fired_axis = ""
         self.bin = b
         if not fired:
             self.fired_axis = ""
-        if np.all(np.isfinite(reading)) and math.isfinite(heading):
-            if self.heading_ref is None:
-                self.heading_ref = heading
+        # Python floats (issue #13): numpy's all(isfinite) and in-place add cost microseconds here
+        r = reading.tolist() if isinstance(reading, np.ndarray) else list(reading)
+        if all(map(math.isfinite, r)) and math.isfinite(heading):
+            ref = self.heading_ref
+            if ref is None:
+                ref = heading
             # unwrap the heading against the last one so the interval's mean is not torn at +-pi
-            hd = self.heading_ref + math.remainder(heading - self.heading_ref, 2.0 * math.pi)
+            hd = ref + math.remainder(heading - ref, 2.0 * math.pi)
             self.heading_ref = hd
-            self.acc += (float(reading[0]), float(reading[1]), hd)
+            acc = self.acc
+            acc[0] += float(r[0])
+            acc[1] += float(r[1])
+            acc[2] += hd
             self.acc_n += 1
         return fired

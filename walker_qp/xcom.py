@@ -101,19 +101,42 @@ class StateVariableFilter:
         w = bandwidth_rad_s
         self.ad, b0, b1 = foh(np.array([[0.0, 1.0], [-w * w, -2.0 * w]]), np.array([[0.0], [w * w]]), dt_s)
         self.b0, self.b1 = b0[:, 0], b1[:, 0]
+        self._adt = self.ad.T  # a view, as the product was always written (``x @ Ad.T``)
+        self._b = (*self.b0.tolist(), *self.b1.tolist())
         self.x = np.zeros((channels, 2))
-        self.u_prev = np.zeros(channels)
+        self._x_flat = self.x.reshape(-1)  # a view: slice assignment into it allocates nothing
+        self._xa = np.zeros((channels, 2))  # x Ad', preallocated
+        self._u_prev = [0.0] * channels
         self.started = False
+
+    @property
+    def u_prev(self) -> Array:
+        """The last input (one value per channel)."""
+        return np.array(self._u_prev)
 
     def reset(self) -> None:
         self.started = False
 
     def update(self, u: Array) -> Array:
+        """``x <- x Ad' + u_prev b0' + u b1'`` per channel (the first-order hold of :func:`foh`).
+
+        The product ``x Ad'`` is numpy's (the same matmul, into a preallocated array), the rest Python
+        floats: the same products and sums, in the same order, as
+        ``x @ Ad.T + np.outer(u_prev, b0) + np.outer(u, b1)`` (issue #13: several times cheaper
+        on 2-4 channels).  In place: the returned :attr:`x` is the same array every call.
+        """
+        uu = [float(v) for v in (u.tolist() if isinstance(u, np.ndarray) else u)]
         if not self.started:
-            self.x[:, 0], self.x[:, 1], self.started = u, 0.0, True
-            self.u_prev = np.array(u, dtype=float)
-        self.x = self.x @ self.ad.T + np.outer(self.u_prev, self.b0) + np.outer(u, self.b1)
-        self.u_prev = np.array(u, dtype=float)
+            self.x[:, 0], self.x[:, 1], self.started = uu, 0.0, True
+            self._u_prev = uu
+        xa = self._xa
+        np.matmul(self.x, self._adt, out=xa)
+        b00, b01, b10, b11 = self._b
+        out: list[float] = []
+        for (p, v), a, c in zip(xa.tolist(), self._u_prev, uu, strict=True):
+            out += ((p + a * b00) + c * b10, (v + a * b01) + c * b11)
+        self._x_flat[:] = out
+        self._u_prev = uu
         return self.x
 
 
