@@ -8,6 +8,8 @@ the admittance restarts from what was sent and cannot wind up.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -50,8 +52,9 @@ class Admittance:
         yaw = zoh_coefficients(cfg.yaw_inertia_kgm2, cfg.yaw_damping_nms_rad, dt_s)
         self.a = np.array([ax[0], ax[0], yaw[0]])
         self.g = np.array([ax[1], ax[1], yaw[1]])
+        self._ag = (ax[0], ax[0], yaw[0], ax[1], ax[1], yaw[1])  # the same, as floats
 
-    def reference(self, velocity_sent: Array, wrench_base: Array) -> Array:
+    def reference(self, velocity_sent: Array | Sequence[float], wrench_base: Array | Sequence[float]) -> Array:
         """Next reference twist ``(v_x, v_y, Omega)`` from the twist last sent and the wrench.
 
         Parameters
@@ -61,4 +64,14 @@ class Admittance:
         wrench_base
             ``(F_x [N], F_y [N], M_z [N m])`` measured at the handle, base frame.
         """
-        return self.a * velocity_sent + self.g * wrench_base
+        v0, v1, v2 = _floats3(velocity_sent)
+        f0, f1, f2 = _floats3(wrench_base)
+        a0, a1, a2, g0, g1, g2 = self._ag
+        # ``a * v + g * F`` per axis: the elementwise operations numpy makes, in floats (issue #13)
+        return np.array((a0 * v0 + g0 * f0, a1 * v1 + g1 * f1, a2 * v2 + g2 * f2))
+
+
+def _floats3(v: Array | Sequence[float]) -> tuple[float, float, float]:
+    """Three floats of a 3-vector (numpy array, list or tuple)."""
+    a, b, c = v.tolist() if isinstance(v, np.ndarray) else v
+    return float(a), float(b), float(c)

@@ -97,7 +97,13 @@ class TunnelInputs:
     damping_ns_m: Array
 
 
-@dataclass
+#: Placeholder of a :class:`FilterResult` field that :meth:`SafetyFilter.filter` always sets before
+#: it returns (saves allocating arrays that are replaced anyway; never seen by a caller).
+_PENDING: Array = np.zeros(0)
+_PENDING.setflags(write=False)
+
+
+@dataclass(slots=True)
 class FilterResult:
     """One cycle's safety-filter outcome (all of it goes to the cycle log)."""
 
@@ -449,7 +455,7 @@ class QPBuilder:
 
     def slack_n(self, sigma: Array) -> Array:
         """The tunnel slack in newtons, ``s = c sigma`` (the unscaled law's residual)."""
-        return self.tunnel_c * np.asarray(sigma[:2], dtype=float)
+        return np.multiply(self.tunnel_c, sigma[:2])
 
 
 #: ``qp.secondary`` / ``qp.solver`` names -> solver registry names (and the options from config).
@@ -609,7 +615,7 @@ class SafetyFilter:
         problem = b.build(u_ref, u_prev, t, tunnel)
         t1 = time.perf_counter()
         self.last_problem = problem
-        res = FilterResult(command=np.zeros(3), source="qp", build_us=(t1 - t0) * 1e6)
+        res = FilterResult(command=_PENDING, source="qp", build_us=(t1 - t0) * 1e6, slack_n=_PENDING)
         # once a cycle, into preallocated arrays: the judge's check and the guard read the same rows
         b.hard.update(problem)  # = problem.hard_halfspaces(), rows in another order
         sol, reason = self._judge(self.backend, problem, self.deadline_s, res)
@@ -636,6 +642,7 @@ class SafetyFilter:
             self.stats.fallbacks += 1
             target = self.fallback_target(u_ref, tunnel) if candidate is None else candidate
             u_cmd = self.fallback(np.array(target, dtype=float), np.array(u_prev, dtype=float))
+            res.slack_n = np.zeros(2)
         else:
             assert sol is not None
             u_cmd = np.array(sol.x[:3])
