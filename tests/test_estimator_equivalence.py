@@ -146,3 +146,39 @@ def test_encoder_noise_is_filterpys_continuous_white_jerk_q_bit_for_bit(dt: floa
     ref = Q_continuous_white_noise(dim=3, dt=dt, spectral_density=cfg.encoder_jerk_density)
     assert q.dtype == ref.dtype and np.array_equal(q, ref)
     assert r == (sensor.encoder_accuracy_m / 3.0) ** 2
+
+
+@pytest.mark.parametrize("dt", [0.001, 0.005])
+def test_shared_prediction_gives_each_bank_its_own_numbers_bit_for_bit(dt: float) -> None:
+    """:class:`SharedPrediction` (the controller's banks predicted in one product, issue #13) against
+    the same banks alone, on the same readings, through resets and predict-only cycles."""
+    from walker_qp.config import SensorConfig
+    from walker_qp.estimation import EncoderFilter, SharedPrediction
+
+    cfg = EstimatorConfig()
+
+    def banks() -> list[KalmanBank]:
+        return [
+            EncoderFilter(cfg, SensorConfig(), dt).bank,
+            KalmanBank(cfg, dt),
+            KalmanBank(cfg, dt, noise=torso_noise(cfg, dt), h_rows=H_TORSO),
+        ]
+
+    alone, shared = banks(), banks()
+    group = SharedPrediction(shared)
+    assert all(b.state.base is group.state for b in shared)  # the states are rows of one array now
+    rng = np.random.default_rng(7)
+    n = 3000
+    zs = [rng.normal(0.0, 0.05, (n, b.axes)).cumsum(axis=0) for b in alone]
+    for k in range(n):
+        group.predict()
+        for i, (a, b) in enumerate(zip(alone, shared, strict=True)):
+            if k % 997 == 500 + i:  # a reset after the shared prediction: the bank predicts for itself
+                a.reset(zs[i][k])
+                b.reset(zs[i][k])
+            if k % 1009 == 100 + i:  # a cycle without a reading
+                a.predict()
+                b.predict()
+                continue
+            ra, rb = a.update(zs[i][k]), b.update(zs[i][k])
+            assert ra.tobytes() == rb.tobytes(), f"bank {i} differs at cycle {k}"

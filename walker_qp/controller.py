@@ -20,7 +20,14 @@ from numpy.typing import NDArray
 import solvers
 from walker_qp.admittance import Admittance
 from walker_qp.config import WalkerConfig
-from walker_qp.estimation import EncoderFilter, KalmanBank, Odometry, StateEstimator, torso_noise
+from walker_qp.estimation import (
+    EncoderFilter,
+    KalmanBank,
+    Odometry,
+    SharedPrediction,
+    StateEstimator,
+    torso_noise,
+)
 from walker_qp.fall_prevention import FallPrevention, SpeedObserver, TunnelState
 from walker_qp.kinematics import Kinematics
 from walker_qp.log import RateLimitedLog
@@ -114,6 +121,14 @@ def rot2(angle_rad: float) -> Array:
     return np.array([[c, -s], [s, c]])
 
 
+#: The torso reading handed to the trigger while the force is invalid (no evidence of a fall).
+NAN_XY: Array = np.full(2, math.nan)
+NAN_XY.setflags(write=False)
+
+#: Each fall-prevention state's name (``TunnelState.value``: an enum's ``value`` is a descriptor
+#: lookup, a dict's a fraction of it; issue #13).
+STATE_NAMES: dict[TunnelState, str] = {s: s.value for s in TunnelState}
+
 #: Stages of one cycle, in order, as :meth:`Controller.stage_times_us` reports them.
 STAGES = (
     "validate",
@@ -199,8 +214,17 @@ class Controller:
         # the wheel readings are filtered before the odometry (estimation.EncoderFilter: raw noise through
         # the caster kinematics drifts the pose in proportion to the rate)
         self.encoders = EncoderFilter(cfg.estimator, cfg.sensor, self.dt_s)
+        # the banks' predictions in one product at the top of each cycle (estimation.SharedPrediction)
+        banks = [b for b in (self.estimator, self.torso) if isinstance(b, KalmanBank)]
+        if banks and self.encoders.enabled:
+            banks.insert(0, self.encoders.bank)
+        self._predict = SharedPrediction(banks).predict if banks else None
         self._z = np.zeros(3)  # the torso filter's reading, reused every cycle
+        # views handed to the trigger each cycle (a trigger reads its inputs within the cycle, keeps no view)
+        self._z_xy = self._z[:2]
+        self._pose_xy = self.odometry.pose[:2]
         self._max_force_n = cfg.sensor.max_force_n
+        self._stale_after_s = cfg.control.stale_after_s
         self._jump_step_m = 5.0 * cfg.limits.wheel_speed_max_mps * self.dt_s  # per cycle since the last valid reading
         self._jump_slack_m = 5.0 * cfg.sensor.encoder_accuracy_m
         self._k_int, self._b_int = cfg.interaction.stiffness_n_m, cfg.interaction.damping_ns_m
@@ -274,7 +298,8 @@ class Controller:
             self._last_raw = pos
         if not ok:
             faults.append("encoder_invalid")
-        if not math.isfinite(meas.age_s) or meas.age_s > self.cfg.control.stale_after_s:
+        age = meas.age_s
+        if not math.isfinite(age) or age > self._stale_after_s:
             faults.append("stale")
         return w, (pos if ok else None), faults
 
@@ -385,6 +410,8 @@ class Controller:
             self.log.warning("faults", "cycle t=%.3f faults: %s", meas.t_s, ",".join(faults))
         marks[1] = time.perf_counter()
         odo = self.odometry
+        if self._predict is not None:
+            self._predict()
         if wheels is not None:
             pose = odo.update4(*self.encoders.update4(*wheels))
         else:  # no reading: the pose is held and the encoder filter starts again at the next one
@@ -435,9 +462,9 @@ class Controller:
                 tor_t[0][2],
                 tor_t[1][2],
                 (up0, up1, up2 * self._lever_m),
-                np.array(z[:2]) if "force_invalid" not in faults else np.full(2, np.nan),
+                self._z_xy if "force_invalid" not in faults else NAN_XY,
                 psi,
-                np.array((x, y)),
+                self._pose_xy,
             )
         fired = self.trigger.update(inputs)
         prev_state = self.fall.state
@@ -464,7 +491,7 @@ class Controller:
         marks[4] = time.perf_counter()
 
         # admittance reference and the support law
-        u_ref = self.admittance.reference(self.u_prev, np.array(wrench))
+        u_ref = self.admittance.reference((up0, up1, up2), wrench)
         tunnel = None
         if not self._zone and self.fall.coasting:
             # the walker keeps its trigger speed until its shaped stop will end under the torso
@@ -491,6 +518,7 @@ class Controller:
         self.u_prev = u
         self.stats.cycles += 1
         bits = sum(FAULT_BITS.get(f, 0) for f in faults) if faults else 0
+        state_name = STATE_NAMES[state]
         marks[7] = time.perf_counter()
         self.record = {
             "t_s": meas.t_s,
@@ -511,7 +539,7 @@ class Controller:
             "trigger_value": float(self.trigger.value),
             "fired": bool(fired),
             "fired_axis": self.trigger.fired_axis,
-            "state": state.value,
+            "state": state_name,
             "event": event,
             "anchor": self.fall.anchor_m.tolist() if tunnel is not None else None,
             "u_ref": u_ref.tolist(),
@@ -532,7 +560,7 @@ class Controller:
         }
         t_end = marks[8] = time.perf_counter()
         self.record["step_us"] = (t_end - t_start) * 1e6
-        return Command(meas.t_s, np.array(wheels_cmd), u, state.value, event == "trigger", bits, False)
+        return Command(meas.t_s, np.array(wheels_cmd), u, state_name, event == "trigger", bits, False)
 
     def _support_force(self, tunnel: TunnelInputs, u: list[float]) -> list[float]:
         """Support force ``F_sup`` of the command sent (eq 7.28-7.29), tunnel frame [N]."""

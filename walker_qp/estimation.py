@@ -267,10 +267,14 @@ class KalmanBank(_AxisStates):
         self._hx_diag = self._hx.reshape(-1)[:: axes + 1]
         self._innov = np.zeros((axes, axes))  # diag(z - H x): times K gives K_a y_a per row, exactly
         self._innov_diag = self._innov.reshape(-1)[:: axes + 1]
+        #: the prediction made ahead for this cycle by a :class:`SharedPrediction` (None: make it here)
+        self._ahead: Array | None = None
+        self._ahead_fresh = False
         self.reset(pose0)
 
     def reset(self, pose0: Array | None = None) -> None:
         """Restart at ``pose0`` with zero velocity and acceleration, ``P = I``, gain step 0."""
+        self._ahead_fresh = False
         self.state[...] = 0.0
         if pose0 is not None:
             self.state[:, 0] = np.asarray(pose0, dtype=float)[: self.axes]
@@ -281,6 +285,7 @@ class KalmanBank(_AxisStates):
 
         The gain step is not advanced: the next reading is corrected with the gain
         the schedule holds for it (exact once the gain has converged)."""
+        self._ahead_fresh = False
         np.dot(self.state, self.ft, out=self._xp)
         self.state[...] = self._xp
         return self.state
@@ -288,9 +293,14 @@ class KalmanBank(_AxisStates):
     def update(self, z: Array) -> Array:
         """Predict and correct every axis with one reading each; returns :attr:`state`."""
         xp, tmp = self._xp, self._tmp
-        np.dot(self.state, self.ft, out=xp)  # x <- F x, per row (eq 6.4)
-        np.dot(xp, self._ht, out=self._hx)
-        np.subtract(z, self._hx_diag, out=self._innov_diag)  # innovation y = z - H x (eq 6.8)
+        if self._ahead_fresh:  # F x and H F x made ahead, from this very state (SharedPrediction)
+            self._ahead_fresh = False
+            hx = self._ahead
+        else:
+            np.dot(self.state, self.ft, out=xp)  # x <- F x, per row (eq 6.4)
+            np.dot(xp, self._ht, out=self._hx)
+            hx = self._hx_diag
+        np.subtract(z, hx, out=self._innov_diag)  # innovation y = z - H x (eq 6.8)
         k = self.k
         if k < self.schedule_steps:
             gain = self.gains[k]
@@ -300,6 +310,53 @@ class KalmanBank(_AxisStates):
         np.dot(self._innov, gain, out=tmp)  # row a: y_a K_a (the off-diagonal zeros add exactly 0)
         np.add(xp, tmp, out=self.state)  # x <- x + K y
         return self.state
+
+
+class SharedPrediction:
+    """The predictions ``F x`` (eq 6.4) and ``H F x`` of several :class:`KalmanBank` s in one
+    product each, made ahead of the cycle's readings (issue #13).
+
+    A cycle's banks are corrected one after the other (the encoders' output is the odometry's
+    input, the pose the walker filter's, its heading the torso reading's), but none of their
+    predictions depends on this cycle's readings: :meth:`predict` makes all of them at the top
+    of the cycle, two numpy products instead of two per bank.  The banks' states become rows of
+    one array (:attr:`state`; each bank's :attr:`KalmanBank.state` is a view of its rows, updated
+    in place as before).  Each row's product is the one the bank makes alone (a row of a BLAS
+    product does not depend on the other rows: ``tests/test_estimator_equivalence.py`` checks the
+    bits), and a bank whose state changed after :meth:`predict` (a reset, a predict-only cycle)
+    predicts for itself as before.
+
+    Parameters
+    ----------
+    banks
+        Banks with the same ``F`` (the same period), in any order.
+    """
+
+    def __init__(self, banks: list[KalmanBank]) -> None:
+        ft = banks[0].ft
+        if any(b.ft.tobytes() != ft.tobytes() for b in banks):
+            raise ValueError("SharedPrediction needs banks with the same F (the same period)")
+        n = sum(b.axes for b in banks)
+        self.banks = banks
+        self.ft = ft
+        self.state = np.zeros((n, 3))
+        self._xp = np.zeros((n, 3))
+        self._ht = np.ascontiguousarray(np.vstack([b.h for b in banks]).T)
+        self._hx = np.zeros((n, n))  # xp @ H' of every row against every row: its diagonal is used
+        hx_diag = self._hx.reshape(-1)[:: n + 1]
+        o = 0
+        for b in banks:
+            rows = slice(o, o + b.axes)
+            self.state[rows] = b.state
+            b.state, b._xp, b._ahead = self.state[rows], self._xp[rows], hx_diag[rows]
+            o += b.axes
+
+    def predict(self) -> None:
+        """``F x`` and ``H F x`` of every bank's current state; each bank's next :meth:`KalmanBank.update` uses them."""
+        np.dot(self.state, self.ft, out=self._xp)  # x <- F x, per row (eq 6.4)
+        np.dot(self._xp, self._ht, out=self._hx)
+        for b in self.banks:
+            b._ahead_fresh = True
 
 
 class EncoderFilter:
