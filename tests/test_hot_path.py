@@ -22,9 +22,12 @@ from walker_qp.estimation import KalmanBank, Odometry, torso_noise
 from walker_qp.kinematics import Kinematics
 
 #: Bytes a run may end up holding beyond its start without a per-cycle leak: a few
-#: counters that are heap ints of another size by then.  Anything kept per cycle
-#: would be >= 32 bytes x the hundreds of cycles measured.
-SLACK = 128
+#: counters that are heap ints of another size by then, and the fill of the interpreter's
+#: free lists (freed floats, tuples and lists are kept for reuse, still traced: up to 100
+#: floats = 2.4 kB, and which ones are in them at the two ends depends on the last
+#: operations of the code path; issue #13's float arithmetic made that visible).  Anything
+#: kept per cycle would be >= 24 bytes x the hundreds of cycles measured (>= 12 kB).
+SLACK = 4096
 
 
 def traced(fn: Callable[[int], object], cycles: int, warmup: int) -> tuple[int, int]:
@@ -136,3 +139,42 @@ def test_hot_path_calls_no_deepcopy_filterpy_or_linalg() -> None:
     # and T is built once per caster state: one CasterFrame.set that changes T per cycle
     sets = [v for (fn, _line, name), v in called.items() if name == "wheel_rows"]
     assert sets and sets[0][1] <= len(ms)
+
+
+def test_state_variable_filter_is_the_numpy_expression_bit_for_bit() -> None:
+    """``StateVariableFilter.update`` (in place, floats; issue #13) against ``x @ Ad.T + outer + outer``."""
+    from walker_qp.xcom import StateVariableFilter
+
+    rng = np.random.default_rng(6)
+    for channels in (1, 2, 4):
+        f = StateVariableFilter(4.0, 0.001, channels)
+        x, u_prev = np.zeros((channels, 2)), np.zeros(channels)
+        for k in range(3000):
+            u = rng.normal(0.0, 1.0, channels) + 1e-3 * k
+            if k == 0:
+                x[:, 0], x[:, 1], u_prev = u, 0.0, u.copy()
+            x = x @ f.ad.T + np.outer(u_prev, f.b0) + np.outer(u, f.b1)
+            u_prev = u
+            assert f.update(u).tobytes() == x.tobytes(), f"{channels} channels, cycle {k}"
+
+
+def test_stride_comb_trigger_step_allocates_nothing_that_lives_on() -> None:
+    """The default trigger alone over many grid samples and period searches (issue #13)."""
+    from walker_qp.config import TriggerConfig
+    from walker_qp.stride_comb import StrideCombTrigger
+    from walker_qp.triggers import TriggerInputs
+
+    dt = 0.001
+    trig = StrideCombTrigger(TriggerConfig(), dt)
+    t = np.arange(6000) * dt
+    xy = np.stack([0.5 * t, 0.03 * np.sin(2.0 * np.pi * t / 1.1)], axis=1)
+    xy += np.random.default_rng(3).normal(0.0, 1e-3, xy.shape)
+    zero = np.zeros(2)
+
+    def cycle(k: int) -> None:
+        trig.update(TriggerInputs(float(t[k]), dt, zero, zero, zero, 0.0, 0.0, (0.0, 0.0, 0.0), xy[k], 0.0, zero))
+
+    growth, peak = traced(cycle, 3000, 3000)
+    assert trig.judged > 200 and trig.period_known  # grid samples judged, the period found
+    assert growth <= SLACK, f"StrideCombTrigger.update keeps {growth} bytes over 3000 cycles"
+    assert peak < 8192, f"StrideCombTrigger.update peaks at {peak} bytes"

@@ -70,13 +70,20 @@ def stride_comb(v: Array, lag_h: int, lag_t: float) -> Array:
     """
     n = v.shape[0] - 1
 
-    def at(lag: float) -> Array:
+    def at(lag: float) -> list[float]:
         pos = n - lag
         i = math.floor(pos)
         f = pos - i
-        return v[i] if f == 0.0 else v[i] + f * (v[i + 1] - v[i])
+        a: list[float] = v[i].tolist()
+        if f == 0.0:
+            return a
+        b: list[float] = v[i + 1].tolist()
+        return [p + f * (q - p) for p, q in zip(a, b, strict=True)]
 
-    return (v[n] - v[n - lag_h]) - (at(lag_t) - at(lag_t + lag_h))
+    # row by row in Python floats (issue #13): the same elementwise operations, in the same order
+    now, back = v[n].tolist(), v[n - lag_h].tolist()
+    then, before = at(lag_t), at(lag_t + lag_h)
+    return np.array([(a - b) - (c - d) for a, b, c, d in zip(now, back, then, before, strict=True)])
 
 
 def amdf_period(lateral: Array, lo: int, hi: int, window: int, work: Array | None = None) -> float | None:
@@ -159,6 +166,8 @@ class StrideCombTrigger:
         w = cfg.comb_filter_bandwidth_rad_s
         ad, b0, b1 = foh(np.array([[0.0, 1.0], [-w * w, -2.0 * w]]), np.array([[0.0], [w * w]]), g)
         self.ad, self.b0, self.b1 = ad, b0[:, 0], b1[:, 0]
+        self._b = (*self.b0.tolist(), *self.b1.tolist())
+        self._ad_state = np.zeros((2, 2))  # Ad state', preallocated
         self.lag_h = max(1, round(cfg.comb_window_s / g))
         self.lo = max(1, round(cfg.comb_stride_min_s / g))
         self.hi = max(self.lo + 2, round(cfg.comb_stride_max_s / g))
@@ -185,6 +194,7 @@ class StrideCombTrigger:
         self.acc = [0.0, 0.0, 0.0]  # sum of (x, y, heading) over the current grid interval (floats)
         self.acc_n = 0
         self.state = np.zeros((2, 2))  # (x, y) rows: filtered position, velocity
+        self._state_flat = self.state.reshape(-1)  # a view: slice assignment into it allocates nothing
         self.u_prev: Array | None = None
         self.hist = np.zeros((self.n_hist, 2))
         self.lateral = np.zeros(self.n_hist)
@@ -222,10 +232,14 @@ class StrideCombTrigger:
         if self.u_prev is None:
             self.state[:, 0], self.state[:, 1] = z, 0.0
             self.u_prev = z.copy()
-        self.state = self.ad @ self.state.T
-        self.state = self.state.T + np.outer(self.u_prev, self.b0) + np.outer(z, self.b1)
+        # state <- (Ad state')' + u_prev b0' + z b1' (first-order hold): the matmul into a buffer, the
+        # rest in floats, the same operations in the same order as with numpy's outer products
+        (px, py), (vx, vy) = np.matmul(self.ad, self.state.T, out=self._ad_state).tolist()
+        (u0, u1), (z0, z1) = self.u_prev.tolist(), z.tolist()
+        b00, b01, b10, b11 = self._b
+        vx, vy = (vx + u0 * b01) + z0 * b11, (vy + u1 * b01) + z1 * b11
+        self._state_flat[:] = ((px + u0 * b00) + z0 * b10, vx, (py + u1 * b00) + z1 * b10, vy)
         self.u_prev[:] = z
-        vx, vy = self.state[:, 1]
         c, s = math.cos(heading), math.sin(heading)
         row = (c * vx + s * vy, -s * vx + c * vy)
         if self.count < self.n_hist:
