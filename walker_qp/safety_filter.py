@@ -230,7 +230,12 @@ class HardRows:
             v = self._views[k] = (g, g[:, :3], self.h[:k], self._denom[:k], self._hm[:k], self._gx[:k], self._over[:k])
         self.k = k
         self._g, self._g3, self._h, self._d, self._hmk, self._gxk, self._overk = v
-        self._hm_rows = self._hmk.tolist()  # the guard's bounds as floats (refreshed with the faces)
+        self._refresh_rows()
+
+    def _refresh_rows(self) -> None:
+        """The rows' bounds and scales as floats (refreshed with the faces)."""
+        self._hm_rows = self._hmk.tolist()  # the guard's bounds
+        self._hd_rows = list(zip(self._h.tolist(), self._d.tolist(), strict=True))  # the violation's
 
     def update(self, problem: Problem) -> tuple[Array, Array]:
         """Read this cycle's hard rows off the builder's ``problem``; return ``(G, h)`` (views)."""
@@ -268,16 +273,16 @@ class HardRows:
         if k != self.k:
             self._set_k(k)
         if k > self._base:
-            self._hm_rows = self._hmk.tolist()
+            self._refresh_rows()
         return self._g, self._h
 
     def violation(self, x: Array) -> float:
         """:func:`solvers.base.halfspace_violation` of this cycle's rows at ``x`` (same number)."""
         gx = self._gxk
         np.dot(self._g, x[: self.g.shape[1]], out=gx)
-        gx -= self._h
-        gx /= self._d
-        rows = gx.tolist()  # a Python max of a few floats: exact, and a fraction of numpy's reduction
+        # (G x - h) / max(1, |h|) per row in floats (the two elementwise operations numpy made), and a
+        # Python max of a few floats: exact, and a fraction of numpy's calls and reduction
+        rows = [(v - h) / d for v, (h, d) in zip(gx.tolist(), self._hd_rows, strict=True)]
         if math.isfinite(sum(rows)):
             return max(rows)
         # a non-finite x makes every row NaN or inf (its zero coefficients too): the general function
