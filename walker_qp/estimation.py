@@ -269,6 +269,7 @@ class KalmanBank(_AxisStates):
         self._innov_diag = self._innov.reshape(-1)[:: axes + 1]
         #: the prediction made ahead for this cycle by a :class:`SharedPrediction` (None: make it here)
         self._ahead: Array | None = None
+        self._ahead_state: Array | None = None  # the state array it was made from
         self._ahead_fresh = False
         self.reset(pose0)
 
@@ -293,9 +294,10 @@ class KalmanBank(_AxisStates):
     def update(self, z: Array) -> Array:
         """Predict and correct every axis with one reading each; returns :attr:`state`."""
         xp, tmp = self._xp, self._tmp
-        if self._ahead_fresh:  # F x and H F x made ahead, from this very state (SharedPrediction)
+        hx = self._ahead
+        if self._ahead_fresh and hx is not None and self.state is self._ahead_state:
+            # F x and H F x made ahead, from this very state (SharedPrediction)
             self._ahead_fresh = False
-            hx = self._ahead
         else:
             np.dot(self.state, self.ft, out=xp)  # x <- F x, per row (eq 6.4)
             np.dot(xp, self._ht, out=self._hx)
@@ -349,6 +351,7 @@ class SharedPrediction:
             rows = slice(o, o + b.axes)
             self.state[rows] = b.state
             b.state, b._xp, b._ahead = self.state[rows], self._xp[rows], hx_diag[rows]
+            b._ahead_state = b.state
             o += b.axes
 
     def predict(self) -> None:
