@@ -97,7 +97,13 @@ class TunnelInputs:
     damping_ns_m: Array
 
 
-@dataclass
+#: Placeholder of a :class:`FilterResult` field that :meth:`SafetyFilter.filter` always sets before
+#: it returns (saves allocating arrays that are replaced anyway; never seen by a caller).
+_PENDING: Array = np.zeros(0)
+_PENDING.setflags(write=False)
+
+
+@dataclass(slots=True)
 class FilterResult:
     """One cycle's safety-filter outcome (all of it goes to the cycle log)."""
 
@@ -224,7 +230,12 @@ class HardRows:
             v = self._views[k] = (g, g[:, :3], self.h[:k], self._denom[:k], self._hm[:k], self._gx[:k], self._over[:k])
         self.k = k
         self._g, self._g3, self._h, self._d, self._hmk, self._gxk, self._overk = v
-        self._hm_rows = self._hmk.tolist()  # the guard's bounds as floats (refreshed with the faces)
+        self._refresh_rows()
+
+    def _refresh_rows(self) -> None:
+        """The rows' bounds and scales as floats (refreshed with the faces)."""
+        self._hm_rows = self._hmk.tolist()  # the guard's bounds
+        self._hd_rows = list(zip(self._h.tolist(), self._d.tolist(), strict=True))  # the violation's
 
     def update(self, problem: Problem) -> tuple[Array, Array]:
         """Read this cycle's hard rows off the builder's ``problem``; return ``(G, h)`` (views)."""
@@ -262,16 +273,16 @@ class HardRows:
         if k != self.k:
             self._set_k(k)
         if k > self._base:
-            self._hm_rows = self._hmk.tolist()
+            self._refresh_rows()
         return self._g, self._h
 
     def violation(self, x: Array) -> float:
         """:func:`solvers.base.halfspace_violation` of this cycle's rows at ``x`` (same number)."""
         gx = self._gxk
         np.dot(self._g, x[: self.g.shape[1]], out=gx)
-        gx -= self._h
-        gx /= self._d
-        rows = gx.tolist()  # a Python max of a few floats: exact, and a fraction of numpy's reduction
+        # (G x - h) / max(1, |h|) per row in floats (the two elementwise operations numpy made), and a
+        # Python max of a few floats: exact, and a fraction of numpy's calls and reduction
+        rows = [(v - h) / d for v, (h, d) in zip(gx.tolist(), self._hd_rows, strict=True)]
         if math.isfinite(sum(rows)):
             return max(rows)
         # a non-finite x makes every row NaN or inf (its zero coefficients too): the general function
@@ -449,7 +460,7 @@ class QPBuilder:
 
     def slack_n(self, sigma: Array) -> Array:
         """The tunnel slack in newtons, ``s = c sigma`` (the unscaled law's residual)."""
-        return self.tunnel_c * np.asarray(sigma[:2], dtype=float)
+        return np.multiply(self.tunnel_c, sigma[:2])
 
 
 #: ``qp.secondary`` / ``qp.solver`` names -> solver registry names (and the options from config).
@@ -609,7 +620,7 @@ class SafetyFilter:
         problem = b.build(u_ref, u_prev, t, tunnel)
         t1 = time.perf_counter()
         self.last_problem = problem
-        res = FilterResult(command=np.zeros(3), source="qp", build_us=(t1 - t0) * 1e6)
+        res = FilterResult(command=_PENDING, source="qp", build_us=(t1 - t0) * 1e6, slack_n=_PENDING)
         # once a cycle, into preallocated arrays: the judge's check and the guard read the same rows
         b.hard.update(problem)  # = problem.hard_halfspaces(), rows in another order
         sol, reason = self._judge(self.backend, problem, self.deadline_s, res)
@@ -636,6 +647,7 @@ class SafetyFilter:
             self.stats.fallbacks += 1
             target = self.fallback_target(u_ref, tunnel) if candidate is None else candidate
             u_cmd = self.fallback(np.array(target, dtype=float), np.array(u_prev, dtype=float))
+            res.slack_n = np.zeros(2)
         else:
             assert sol is not None
             u_cmd = np.array(sol.x[:3])
