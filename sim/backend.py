@@ -45,6 +45,7 @@ class SimWorld:
         self.kin = Kinematics(cfg.geometry)
         self.plant = WalkerPlant(self.kin, cfg.plant, MAX_SIM_STEP_S)
         self.patient = Patient(scenario.subject, list(scenario.segments), scenario.fall)
+        self._traj: list[tuple[float, ...]] = []  # the plant's states over one advance (reused)
         self.reset()
 
     def reset(self) -> None:
@@ -62,12 +63,12 @@ class SimWorld:
         if abs(h - plant.dt_s) > 1e-12:
             plant.retime(h)
         c0, c1, c2, c3 = np.asarray(wheel_cmd_mps, dtype=float).tolist()
-        for _ in range(n):
-            plant.step4(c0, c1, c2, c3)
-            self.t_s += h
-            x, y, psi = plant.pose_floats
-            vx, vy = plant.velocity_world_floats()
-            patient.step_xy(self.t_s, h, x, y, vx, vy, psi, plant.yaw_rate)
+        # the plant does not feel the patient (velocity-controlled drives): its n steps first, then the
+        # patient's n steps driven by them -- the same operations as interleaving the two
+        traj = self._traj
+        traj.clear()
+        plant.advance(c0, c1, c2, c3, n, traj)
+        self.t_s = patient.run(self.t_s + h, h, traj)
 
     def measure(self) -> Measurement:
         """Noisy encoder and F/T readings now."""

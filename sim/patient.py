@@ -52,6 +52,7 @@ Every parameter, its value and its source are in ``docs/fall-prevention.md``
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +60,7 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 G_MPS2 = 9.81
+FOUR_PI = 4 * math.pi
 
 #: Fall direction -> (forward, left) components in the patient's heading frame.
 FALL_VECTORS: dict[str, tuple[float, float]] = {
@@ -385,73 +387,134 @@ class Patient:
         walker_heading_rad: float,
         walker_yaw_rate: float,
     ) -> None:
-        """:meth:`step` on scalars (the oracle's and the backend's fast path)."""
-        st = self.state
-        if self.fall is not None and not st.falling and t_s >= self.fall.onset_s:
-            self._start_fall(wx, wy)
-        if not st.falling:
-            self._gait_step(t_s, dt_s, wx, wy)
-        elif st.fallen or st.caught:
-            st.tvx = st.tvy = 0.0
-        else:
-            self._fall_step(dt_s, t_s, wx, wy, wvx, wvy)
-        self._interaction(wx, wy, wvx, wvy, walker_heading_rad, walker_yaw_rate)
+        """:meth:`step` on scalars (the oracle's fast path)."""
+        self.run(t_s, dt_s, ((wx, wy, walker_heading_rad, wvx, wvy, walker_yaw_rate),))
 
-    # -- gait ---------------------------------------------------------------------
-    def _gait_step(self, t_s: float, dt_s: float, wx: float, wy: float) -> None:
-        st, sub = self.state, self.subject
-        f, lat, w = self.intended_twist(t_s)
-        if st.pause_s > 0.0:  # gave way to a held walker: stand, relax the arms
-            st.pause_s -= dt_s
-            f = lat = w = 0.0
-            k_relax = dt_s / sub.yield_relax_s  # the arms go soft and the patient steps back to them
-            st.tone += k_relax * (sub.yield_arm_tone - st.tone)
-            st.path_x += k_relax * (wx - st.path_x)
-            st.path_y += k_relax * (wy - st.path_y)
-        elif st.tone < 1.0:
-            st.tone = min(1.0, st.tone + dt_s / sub.yield_relax_s)
-        st.walking = f != 0.0 or lat != 0.0 or w != 0.0
-        k = dt_s / self.smoothing_s
-        st.tw_f += k * (f - st.tw_f)
-        st.tw_l += k * (lat - st.tw_l)
-        st.tw_w += k * (w - st.tw_w)
-        c, s = math.cos(st.path_heading_rad), math.sin(st.path_heading_rad)
-        st.path_x += dt_s * (c * st.tw_f - s * st.tw_l)
-        st.path_y += dt_s * (s * st.tw_f + c * st.tw_l)
-        st.path_heading_rad += st.tw_w * dt_s
-        # the sway grows with walking speed: standing still has no stride
-        walking = min(1.0, math.hypot(st.tw_f, st.tw_l) / max(sub.speed_mps, 1e-6))
-        if walking > 0.05:
-            st.stride_phase += dt_s / sub.stride_time_s
-        c, s = math.cos(st.path_heading_rad), math.sin(st.path_heading_rad)
-        sway = sub.sway_amplitude_m * walking * sway_shape(st.stride_phase, sub.sway_skew, sub.sway_asymmetry)
-        # forward speed oscillates twice a stride: offset = integral of osc * v * sin(4 pi phase)
-        surge = (
-            -sub.forward_oscillation
-            * st.tw_f
-            * sub.stride_time_s
-            / (4 * math.pi)
-            * math.cos(4 * math.pi * st.stride_phase)
-        )
-        nx = st.path_x - s * sway + c * surge
-        ny = st.path_y + c * sway + s * surge
-        # give way: the hands push at most hand_force_max_n (the torso stays within reach of a held walker)
-        reach = sub.hand_force_max_n / sub.interaction_stiffness_n_m
-        ex, ey = nx - wx, ny - wy
-        r = math.hypot(ex, ey)
-        if r > reach:
-            cut = (r - reach) / r
-            nx -= cut * ex
-            ny -= cut * ey
-            st.path_x -= cut * ex
-            st.path_y -= cut * ey
-            st.blocked_s += dt_s
-            if st.blocked_s >= sub.yield_reaction_s:
-                st.pause_s, st.blocked_s = sub.yield_pause_s, 0.0
-        else:
-            st.blocked_s = 0.0
-        st.tvx, st.tvy = (nx - st.tx) / dt_s, (ny - st.ty) / dt_s
-        st.tx, st.ty = nx, ny
+    def run(self, t_s: float, dt_s: float, walker: Sequence[tuple[float, ...]]) -> float:
+        """Advance the patient one ``dt_s`` per walker state, the first at ``t_s`` (then ``t_s + dt_s``, ...).
+
+        ``walker`` holds ``(x, y, psi, v_x, v_y, Omega)`` per step (world frame: position,
+        heading, velocity, yaw rate), as :meth:`sim.plant.WalkerPlant.advance` records them.
+        The gait and the handle's spring-damper run on local floats (the fall on the
+        state, :meth:`_fall_step`); the state is written back after the last step.
+        Returns the time of the last step.
+        """
+        st, sub, fall = self.state, self.subject, self.fall
+        onset = math.inf if fall is None else fall.onset_s
+        # constants of the step (the same floats every step computed)
+        k_relax = dt_s / sub.yield_relax_s
+        k_smooth = dt_s / self.smoothing_s
+        d_phase = dt_s / sub.stride_time_s
+        tone_relaxed = sub.yield_arm_tone
+        speed = max(sub.speed_mps, 1e-6)
+        amp, skew, asym, stride = sub.sway_amplitude_m, sub.sway_skew, sub.sway_asymmetry, sub.stride_time_s
+        neg_osc = -sub.forward_oscillation
+        k_int, b_int = sub.interaction_stiffness_n_m, sub.interaction_damping_ns_m
+        hand_max = sub.hand_force_max_n
+        reach = hand_max / k_int
+        yield_reaction, yield_pause = sub.yield_reaction_s, sub.yield_pause_s
+        k_yaw, b_yaw = sub.yaw_stiffness_nm_rad, sub.yaw_damping_nms_rad
+        cos, sin, hypot = math.cos, math.sin, math.hypot
+        # the state, in locals
+        falling = st.falling
+        px, py, heading = st.path_x, st.path_y, st.path_heading_rad
+        tw_f, tw_l, tw_w = st.tw_f, st.tw_l, st.tw_w
+        tx, ty, tvx, tvy = st.tx, st.ty, st.tvx, st.tvy
+        phase, pause, tone, blocked, walking = st.stride_phase, st.pause_s, st.tone, st.blocked_s, st.walking
+        fx, fy, mz, hand_limited = st.fx, st.fy, st.mz, st.hand_limited
+        peak_hand, peak_load = st.peak_hand_n, st.peak_load_n
+        harness_fx, harness_fy = st.harness_fx, st.harness_fy
+        seg_end = -math.inf
+        f = lat = w = 0.0
+        t = t_last = t_s
+        for wx, wy, psi_w, wvx, wvy, w_w in walker:
+            if not falling and t >= onset:
+                st.path_heading_rad, st.tx, st.ty, st.tvx, st.tvy = heading, tx, ty, tvx, tvy
+                self._start_fall(wx, wy)
+                falling, walking, pause = True, st.walking, st.pause_s
+            if not falling:  # gait
+                if t >= seg_end:  # the segment active at t (time only moves on)
+                    f, lat, w = self.intended_twist(t)
+                    seg_end = self._ends[self._seg] if self._seg < len(self._ends) else math.inf
+                gf, gl, gw = f, lat, w
+                if pause > 0.0:  # gave way to a held walker: stand, relax the arms
+                    pause -= dt_s
+                    gf = gl = gw = 0.0
+                    tone += k_relax * (tone_relaxed - tone)  # the arms go soft and the patient steps back to them
+                    px += k_relax * (wx - px)
+                    py += k_relax * (wy - py)
+                elif tone < 1.0:
+                    tone = tone + k_relax
+                    if not tone < 1.0:
+                        tone = 1.0
+                walking = gf != 0.0 or gl != 0.0 or gw != 0.0
+                tw_f += k_smooth * (gf - tw_f)
+                tw_l += k_smooth * (gl - tw_l)
+                tw_w += k_smooth * (gw - tw_w)
+                c, s = cos(heading), sin(heading)
+                px += dt_s * (c * tw_f - s * tw_l)
+                py += dt_s * (s * tw_f + c * tw_l)
+                heading += tw_w * dt_s
+                # the sway grows with walking speed: standing still has no stride
+                moving = hypot(tw_f, tw_l) / speed
+                if not moving < 1.0:
+                    moving = 1.0
+                if moving > 0.05:
+                    phase += d_phase
+                c, s = cos(heading), sin(heading)
+                sway = amp * moving * sway_shape(phase, skew, asym)
+                # forward speed oscillates twice a stride: offset = integral of osc * v * sin(4 pi phase)
+                surge = neg_osc * tw_f * stride / FOUR_PI * cos(FOUR_PI * phase)
+                nx = px - s * sway + c * surge
+                ny = py + c * sway + s * surge
+                # give way: the hands push at most hand_force_max_n (the torso stays within reach of a held walker)
+                ex, ey = nx - wx, ny - wy
+                r = hypot(ex, ey)
+                if r > reach:
+                    cut = (r - reach) / r
+                    nx -= cut * ex
+                    ny -= cut * ey
+                    px -= cut * ex
+                    py -= cut * ey
+                    blocked += dt_s
+                    if blocked >= yield_reaction:
+                        pause, blocked = yield_pause, 0.0
+                else:
+                    blocked = 0.0
+                tvx, tvy = (nx - tx) / dt_s, (ny - ty) / dt_s
+                tx, ty = nx, ny
+            elif st.fallen or st.caught:
+                tvx = tvy = 0.0
+            else:
+                st.tx, st.ty, st.tvx, st.tvy, st.fx, st.fy = tx, ty, tvx, tvy, fx, fy
+                self._fall_step(dt_s, t, wx, wy, wvx, wvy)
+                tx, ty, tvx, tvy = st.tx, st.ty, st.tvx, st.tvy
+                harness_fx, harness_fy = st.harness_fx, st.harness_fy
+            # the handle: spring-damper between torso and handle (section 5.2), world frame, at most hand_force_max_n
+            k, b = tone * k_int, tone * b_int
+            fx = k * (tx - wx) + b * (tvx - wvx)
+            fy = k * (ty - wy) + b * (tvy - wvy)
+            n = hypot(fx, fy)
+            hand_limited = n > hand_max
+            if hand_limited:
+                fx, fy = fx * hand_max / n, fy * hand_max / n
+                n = hand_max
+            if n > peak_hand:  # max(peak, n), without the call
+                peak_hand = n
+            # the patient's whole horizontal load on the walker (hands + rope): what its wheels must hold
+            load = hypot(fx + harness_fx, fy + harness_fy)
+            if load > peak_load:
+                peak_load = load
+            mz = k_yaw * (heading - psi_w) + b_yaw * ((0.0 if falling else tw_w) - w_w)
+            t_last = t
+            t += dt_s
+        st.path_x, st.path_y, st.path_heading_rad = px, py, heading
+        st.tw_f, st.tw_l, st.tw_w = tw_f, tw_l, tw_w
+        st.tx, st.ty, st.tvx, st.tvy = tx, ty, tvx, tvy
+        st.stride_phase, st.pause_s, st.tone, st.blocked_s, st.walking = phase, pause, tone, blocked, walking
+        st.fx, st.fy, st.mz, st.hand_limited = fx, fy, mz, hand_limited
+        st.peak_hand_n, st.peak_load_n = peak_hand, peak_load
+        return t_last
 
     # -- fall ---------------------------------------------------------------------
     def _start_fall(self, wx: float, wy: float) -> None:
@@ -565,25 +628,6 @@ class Patient:
             st.tvx = st.tvy = 0.0
 
     # -- the handle -----------------------------------------------------------------
-    def _interaction(self, wx: float, wy: float, wvx: float, wvy: float, psi_w: float, w_w: float) -> None:
-        """Spring-damper between torso and handle (section 5.2), world frame, at most ``hand_force_max_n``."""
-        st, sub = self.state, self.subject
-        k, b = st.tone * sub.interaction_stiffness_n_m, st.tone * sub.interaction_damping_ns_m
-        fx = k * (st.tx - wx) + b * (st.tvx - wvx)
-        fy = k * (st.ty - wy) + b * (st.tvy - wvy)
-        n = math.hypot(fx, fy)
-        st.hand_limited = n > sub.hand_force_max_n
-        if st.hand_limited:
-            fx, fy = fx * sub.hand_force_max_n / n, fy * sub.hand_force_max_n / n
-            n = sub.hand_force_max_n
-        st.fx, st.fy = fx, fy
-        st.peak_hand_n = max(st.peak_hand_n, n)
-        # the patient's whole horizontal load on the walker (hands + rope): what its wheels must hold
-        st.peak_load_n = max(st.peak_load_n, math.hypot(fx + st.harness_fx, fy + st.harness_fy))
-        st.mz = sub.yaw_stiffness_nm_rad * (st.path_heading_rad - psi_w) + sub.yaw_damping_nms_rad * (
-            (0.0 if st.falling else st.tw_w) - w_w
-        )
-
     def wrench_base(self, walker_heading_rad: float) -> Array:
         """True handle wrench ``(F_x, F_y, M_z)`` in the walker's base frame."""
         c, s = math.cos(walker_heading_rad), math.sin(walker_heading_rad)

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 from scipy.linalg import expm
 
 from walker_qp.config import PlantConfig, SensorConfig
-from walker_qp.kinematics import Kinematics, caster_rate, wheel_rows
+from walker_qp.kinematics import Kinematics, caster_rate, left_inverse_rows, wheel_rows
 
 Array = NDArray[np.float64]
 
@@ -49,9 +49,11 @@ class WalkerPlant:
     (:func:`walker_qp.kinematics.caster_rate`).
 
     A physics step is a few dozen float operations: ``T(alpha)`` and its left
-    inverse are built once per caster state (a :class:`CasterFrame`, reused by the
-    next step's forward kinematics), the mid-step ``T`` once, and the state lives
-    in floats; the array attributes below are read-only copies made on access.
+    inverse (the rows of a :class:`~walker_qp.kinematics.CasterFrame`) are built
+    once per caster state and reused by the next step's forward kinematics, the
+    mid-step ``T`` once; :meth:`advance` runs a control period's steps with the
+    state in local floats, and the wheel speeds and command residual are computed
+    when read.  The array attributes below are read-only copies made on access.
 
     Attributes
     ----------
@@ -68,7 +70,6 @@ class WalkerPlant:
     def __init__(self, kin: Kinematics, plant: PlantConfig, dt_s: float, alphas0_rad: Array | None = None) -> None:
         self.kin = kin
         self.plant_cfg = plant
-        self._frame = kin.frame()
         self.retime(dt_s)
         self.reset(alphas0_rad)
 
@@ -86,14 +87,19 @@ class WalkerPlant:
     def bd(self) -> Array:
         return np.array(self._zoh[4:])
 
+    def _set_casters(self, a1: float, a2: float) -> None:
+        """``T(alpha)`` and its left inverse at the true caster angles (a :class:`CasterFrame`'s rows)."""
+        self._alphas = (a1, a2)
+        self._rows = wheel_rows(a1, a2, self.kin.jw_inv_rows, self.kin.platform_rows)
+        self._pinv = left_inverse_rows(self._rows)
+
     def reset(self, alphas0_rad: Array | None = None, pose0: Array | None = None) -> None:
         a1, a2 = (0.0, 0.0) if alphas0_rad is None else np.asarray(alphas0_rad, dtype=float).tolist()
         self._pose = [0.0, 0.0, 0.0] if pose0 is None else np.asarray(pose0, dtype=float).tolist()
         self._axis = [0.0] * 6  # per axis [v, dv/dt]: v_x, dv_x, v_y, dv_y, Omega, dOmega
         self._wheel_pos = [0.0] * 4
-        self._wheel_speeds: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
-        self._residual: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
-        self._frame.set(a1, a2)
+        self._last: tuple[float, ...] = ()  # (T rows, u, command) of the last step: residual on demand
+        self._set_casters(a1, a2)
 
     # -- read-only views of the state -----------------------------------------------------
     @property
@@ -121,19 +127,54 @@ class WalkerPlant:
 
     @property
     def alphas_rad(self) -> Array:
-        return np.array(self._frame.alphas_rad)
+        return np.array(self._alphas)
+
+    @property
+    def alphas_floats(self) -> tuple[float, float]:
+        """:attr:`alphas_rad` as floats."""
+        return self._alphas
 
     @property
     def wheel_positions_m(self) -> Array:
         return np.array(self._wheel_pos)
 
     @property
+    def wheel_positions_floats(self) -> list[float]:
+        """:attr:`wheel_positions_m` without a copy (do not modify)."""
+        return self._wheel_pos
+
+    def wheel_speeds_floats(self) -> tuple[float, float, float, float]:
+        """True wheel speeds ``T(alpha) (v_x, v_y, Omega)`` [m/s] (the rigid-body kinematics of the twist now)."""
+        if not self._last:  # at rest since the reset
+            return (0.0, 0.0, 0.0, 0.0)
+        r = self._rows
+        a = self._axis
+        vx, vy, wz = a[0], a[2], a[4]
+        return (
+            r[0] * vx + r[1] * vy + r[2] * wz,
+            r[3] * vx + r[4] * vy + r[5] * wz,
+            r[6] * vx + r[7] * vy + r[8] * wz,
+            r[9] * vx + r[10] * vy + r[11] * wz,
+        )
+
+    @property
     def wheel_speeds_mps(self) -> Array:
-        return np.array(self._wheel_speeds)
+        return np.array(self.wheel_speeds_floats())
 
     @property
     def command_residual_mps(self) -> Array:
-        return np.array(self._residual)
+        """Last step's wheel commands minus ``T`` times their least-squares twist [m/s]."""
+        if not self._last:
+            return np.zeros(4)
+        r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, u0, u1, u2, c0, c1, c2, c3 = self._last
+        return np.array(
+            [
+                c0 - (r0 * u0 + r1 * u1 + r2 * u2),
+                c1 - (r3 * u0 + r4 * u1 + r5 * u2),
+                c2 - (r6 * u0 + r7 * u1 + r8 * u2),
+                c3 - (r9 * u0 + r10 * u1 + r11 * u2),
+            ]
+        )
 
     @property
     def velocity_world(self) -> Array:
@@ -149,51 +190,80 @@ class WalkerPlant:
     def step(self, wheel_cmd_mps: Array) -> None:
         """Advance ``dt_s`` with the wheel commands held (ZOH)."""
         c0, c1, c2, c3 = np.asarray(wheel_cmd_mps, dtype=float).tolist()
-        self.step4(c0, c1, c2, c3)
+        self.advance(c0, c1, c2, c3, 1)
 
     def step4(self, c0: float, c1: float, c2: float, c3: float) -> None:
         """:meth:`step` with the four wheel commands as floats."""
+        self.advance(c0, c1, c2, c3, 1)
+
+    def advance(
+        self, c0: float, c1: float, c2: float, c3: float, n: int, trajectory: list[tuple[float, ...]] | None = None
+    ) -> None:
+        """``n`` steps of ``dt_s`` with the four wheel commands held (ZOH).
+
+        ``trajectory``, when given, receives after each step ``(x, y, psi, v_x, v_y, Omega)``:
+        the pose, the world velocity (:meth:`velocity_world_floats`) and the yaw rate, what the
+        patient model is driven with.  The state lives in local floats for the ``n`` steps;
+        every step is the same operations in the same order as a single step.
+        """
         dt = self.dt_s
-        fr = self._frame  # T(alpha) and its left inverse at the true caster angles now
-        u0, u1, u2 = fr.forward(c0, c1, c2, c3)
-        w0, w1, w2, w3 = fr.inverse(u0, u1, u2)
-        self._residual = (c0 - w0, c1 - w1, c2 - w2, c3 - w3)
-        # each axis through eq 5.3 (exact ZOH): [v, dv]+ = Ad [v, dv] + Bd u
+        h = 0.5 * dt
         a00, a01, a10, a11, b0, b1 = self._zoh
         vx, dvx, vy, dvy, wz, dwz = self._axis
-        nvx, nvy, nwz = vx * a00 + dvx * a01 + u0 * b0, vy * a00 + dvy * a01 + u1 * b0, wz * a00 + dwz * a01 + u2 * b0
-        self._axis = [
-            nvx,
-            vx * a10 + dvx * a11 + u0 * b1,
-            nvy,
-            vy * a10 + dvy * a11 + u1 * b1,
-            nwz,
-            wz * a10 + dwz * a11 + u2 * b1,
-        ]
-        tx, ty, tz = 0.5 * (vx + nvx), 0.5 * (vy + nvy), 0.5 * (wz + nwz)  # trapezoid over the step
         x, y, psi = self._pose
-        psi_mid = psi + 0.5 * tz * dt
-        c, s = math.cos(psi_mid), math.sin(psi_mid)
-        self._pose = [x + dt * (c * tx - s * ty), y + dt * (s * tx + c * ty), psi + dt * tz]
-        # wheels at the mid-step caster angles, casters by their differential drives
-        d = self.kin.geometry.wheel_separation_d_m
-        a1, a2 = fr.alphas_rad
-        e0, e1, e2, e3 = fr.inverse(tx, ty, tz)
-        h = 0.5 * dt
-        m = wheel_rows(
-            a1 + h * caster_rate(e0, e1, d, tz),
-            a2 + h * caster_rate(e2, e3, d, tz),
-            self.kin.jw_inv_rows,
-            self.kin.platform_rows,
-        )
-        dw0 = (m[0] * tx + m[1] * ty + m[2] * tz) * dt
-        dw1 = (m[3] * tx + m[4] * ty + m[5] * tz) * dt
-        dw2 = (m[6] * tx + m[7] * ty + m[8] * tz) * dt
-        dw3 = (m[9] * tx + m[10] * ty + m[11] * tz) * dt
-        fr.set(*self.kin.caster_increments(a1, a2, dw0, dw1, dw2, dw3, tz * dt))
-        p = self._wheel_pos
-        self._wheel_pos = [p[0] + dw0, p[1] + dw1, p[2] + dw2, p[3] + dw3]
-        self._wheel_speeds = fr.inverse(nvx, nvy, nwz)
+        p0, p1, p2, p3 = self._wheel_pos
+        a1, a2 = self._alphas
+        r = self._rows
+        q = self._pinv
+        kin = self.kin
+        d = kin.geometry.wheel_separation_d_m
+        jw, pl = kin.jw_inv_rows, kin.platform_rows
+        cos, sin = math.cos, math.sin
+        add = trajectory.append if trajectory is not None else None
+        u0 = u1 = u2 = 0.0
+        r_start = r
+        for _ in range(n):
+            r_start = r
+            # the least-squares twist of the commands, T(alpha)+ c, at the true caster angles now
+            u0 = q[0] * c0 + q[1] * c1 + q[2] * c2 + q[3] * c3
+            u1 = q[4] * c0 + q[5] * c1 + q[6] * c2 + q[7] * c3
+            u2 = q[8] * c0 + q[9] * c1 + q[10] * c2 + q[11] * c3
+            # each axis through eq 5.3 (exact ZOH): [v, dv]+ = Ad [v, dv] + Bd u
+            nvx, nvy, nwz = vx * a00 + dvx * a01 + u0 * b0, vy * a00 + dvy * a01 + u1 * b0, wz * a00 + dwz * a01 + u2 * b0
+            dvx = vx * a10 + dvx * a11 + u0 * b1
+            dvy = vy * a10 + dvy * a11 + u1 * b1
+            dwz = wz * a10 + dwz * a11 + u2 * b1
+            tx, ty, tz = 0.5 * (vx + nvx), 0.5 * (vy + nvy), 0.5 * (wz + nwz)  # trapezoid over the step
+            vx, vy, wz = nvx, nvy, nwz
+            psi_mid = psi + 0.5 * tz * dt
+            c, s = cos(psi_mid), sin(psi_mid)
+            x, y, psi = x + dt * (c * tx - s * ty), y + dt * (s * tx + c * ty), psi + dt * tz
+            # wheels at the mid-step caster angles (T of the twist now), casters by their differential drives
+            e0 = r[0] * tx + r[1] * ty + r[2] * tz
+            e1 = r[3] * tx + r[4] * ty + r[5] * tz
+            e2 = r[6] * tx + r[7] * ty + r[8] * tz
+            e3 = r[9] * tx + r[10] * ty + r[11] * tz
+            m = wheel_rows(a1 + h * caster_rate(e0, e1, d, tz), a2 + h * caster_rate(e2, e3, d, tz), jw, pl)
+            dw0 = (m[0] * tx + m[1] * ty + m[2] * tz) * dt
+            dw1 = (m[3] * tx + m[4] * ty + m[5] * tz) * dt
+            dw2 = (m[6] * tx + m[7] * ty + m[8] * tz) * dt
+            dw3 = (m[9] * tx + m[10] * ty + m[11] * tz) * dt
+            dpsi = tz * dt
+            n1, n2 = a1 + caster_rate(dw0, dw1, d, dpsi), a2 + caster_rate(dw2, dw3, d, dpsi)
+            if n1 != a1 or n2 != a2:  # T(alpha) and its left inverse once per caster state
+                a1, a2 = n1, n2
+                r = wheel_rows(a1, a2, jw, pl)
+                q = left_inverse_rows(r)
+            p0, p1, p2, p3 = p0 + dw0, p1 + dw1, p2 + dw2, p3 + dw3
+            if add is not None:
+                cp, sp = cos(psi), sin(psi)
+                add((x, y, psi, cp * vx - sp * vy, sp * vx + cp * vy, wz))
+        self._axis = [vx, dvx, vy, dvy, wz, dwz]
+        self._pose = [x, y, psi]
+        self._wheel_pos = [p0, p1, p2, p3]
+        self._alphas, self._rows, self._pinv = (a1, a2), r, q
+        if n > 0:
+            self._last = (*r_start, u0, u1, u2, c0, c1, c2, c3)
 
 
 class Sensors:
