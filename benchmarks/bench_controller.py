@@ -20,7 +20,7 @@ first, so both see the same load; its commands are compared, not sent.  A sample
 of the QPs is then re-solved from scratch with cvxpy (CLARABEL).
 
 A 200 Hz in-memory trial (``sim.trials.run_trial``, fall_S1) is timed as well:
-simulated seconds per wall second on one core.
+simulated seconds per wall second on one core, and the simulator's share of a cycle.
 """
 
 from __future__ import annotations
@@ -185,9 +185,40 @@ def guard_side_by_side(cycles: int = 12000, repeats: int = 5) -> dict[str, Any]:
     }
 
 
-def trial_speed(scenario: str = "fall_S1", repeats: int = 2) -> dict[str, Any]:
-    """A 200 Hz in-memory trial: simulated s per wall s (best of ``repeats``, after a warm-up)."""
-    from sim.trials import run_trial
+class _TimedBackend:
+    """The in-memory backend with its own calls timed (the simulator's share of a trial's cycle)."""
+
+    def __init__(self, inner: InMemoryBackend) -> None:
+        self.inner, self.dt_s, self.sim_s = inner, inner.dt_s, 0.0
+
+    def reset(self) -> Any:
+        return self.inner.reset()
+
+    def step(self, command: Any) -> Any:
+        t0 = time.perf_counter()
+        m = self.inner.step(command)
+        self.sim_s += time.perf_counter() - t0
+        return m
+
+    def truth(self) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        tr = self.inner.truth()
+        self.sim_s += time.perf_counter() - t0
+        return tr
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def trial_speed(scenario: str = "fall_S1", repeats: int = 3) -> dict[str, Any]:
+    """A 200 Hz in-memory trial: simulated s per wall s (best of ``repeats``, after a warm-up).
+
+    ``sim_us_per_cycle``: the simulator's share (plant, patient, sensors, truth: the backend's
+    ``step`` and ``truth``), timed in a second run of the same trial through the same loop;
+    ``rest_us_per_cycle`` is the controller step and the loop's own bookkeeping.
+    """
+    from sim.trials import run_trial, trial_config
+    from walker_qp.loop import run_loop
 
     sc = shipped(scenario)
     run_trial(sc)  # warm-up: imports, gain schedule, solver set-up
@@ -197,7 +228,26 @@ def trial_speed(scenario: str = "fall_S1", repeats: int = 2) -> dict[str, Any]:
         res = run_trial(sc)
         walls.append(time.perf_counter() - t0)
     sim_s = float(res.summary["sim_duration_s"])
-    return {"scenario": scenario, "sim_s": sim_s, "wall_s": min(walls), "x_realtime": sim_s / min(walls)}
+    cycles = int(res.summary["cycles"])
+    shares = []
+    for _ in range(repeats):
+        cfg = trial_config(sc)
+        be = _TimedBackend(InMemoryBackend(cfg, sc))
+        ctl = Controller(cfg, make_solver(cfg))
+        t0 = time.perf_counter()
+        run_loop(cfg, be, ctl, cycles, log=None, keep_records=True)  # type: ignore[arg-type]
+        shares.append((be.sim_s, time.perf_counter() - t0))
+    sim_part, loop_wall = min(shares, key=lambda p: p[1])
+    return {
+        "scenario": scenario,
+        "sim_s": sim_s,
+        "wall_s": min(walls),
+        "x_realtime": sim_s / min(walls),
+        "cycles": cycles,
+        "sim_us_per_cycle": sim_part / cycles * 1e6,
+        "rest_us_per_cycle": (loop_wall - sim_part) / cycles * 1e6,
+        "loadavg": os.getloadavg(),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -255,7 +305,9 @@ def main(argv: list[str] | None = None) -> int:
         t = r["trial"]
         print(
             f"  trial {t['scenario']} at 200 Hz in memory: {t['sim_s']:.2f} s simulated in {t['wall_s']:.3f} s "
-            f"wall = {t['x_realtime']:.1f}x real time (one core)"
+            f"wall = {t['x_realtime']:.1f}x real time (one core); per cycle: simulator {t['sim_us_per_cycle']:.1f} us "
+            f"(plant, patient, sensors, truth), controller step + loop {t['rest_us_per_cycle']:.1f} us; "
+            f"load average {t['loadavg'][0]:.2f}"
         )
     return 0
 

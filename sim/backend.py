@@ -72,8 +72,10 @@ class SimWorld:
 
     def measure(self) -> Measurement:
         """Noisy encoder and F/T readings now."""
-        wrench = self.patient.wrench_base(self.plant.pose_floats[2])
-        return Measurement(self.t_s, self.sensors.encoders(self.plant.wheel_positions_m), self.sensors.wrench(wrench))
+        pl = self.plant
+        wrench = self.patient.wrench_base_floats(pl.pose_floats[2])
+        encoders, ft = self.sensors.read(pl.wheel_positions_floats, wrench)
+        return Measurement(self.t_s, encoders, ft)
 
     def truth(self) -> dict[str, Any]:
         """Ground truth for the cycle log and the ch. 8 metrics."""
@@ -81,13 +83,13 @@ class SimWorld:
         return {
             "walker_pose": list(pl.pose_floats),
             "walker_velocity_world": list(pl.velocity_world_floats()),
-            "wheel_speeds_mps": pl.wheel_speeds_mps.tolist(),
-            "alphas_rad": pl.alphas_rad.tolist(),
-            "torso_m": st.torso_m.tolist(),
+            "wheel_speeds_mps": list(pl.wheel_speeds_floats()),
+            "alphas_rad": list(pl.alphas_floats),
+            "torso_m": [st.tx, st.ty],
             "falling": st.falling,
             "fallen": st.fallen,
-            "fall_excursion_m": st.fall_excursion_m,
-            "interaction_force_n": st.interaction_force_n.tolist(),
+            "fall_excursion_m": st.e,
+            "interaction_force_n": [st.fx, st.fy],
             # the harnessed patient (sim/patient.py): outcome from the torso's state
             "outcome": st.outcome,
             "caught": st.caught,

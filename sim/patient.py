@@ -630,6 +630,10 @@ class Patient:
     # -- the handle -----------------------------------------------------------------
     def wrench_base(self, walker_heading_rad: float) -> Array:
         """True handle wrench ``(F_x, F_y, M_z)`` in the walker's base frame."""
+        return np.array(self.wrench_base_floats(walker_heading_rad))
+
+    def wrench_base_floats(self, walker_heading_rad: float) -> tuple[float, float, float]:
+        """:meth:`wrench_base` as floats."""
         c, s = math.cos(walker_heading_rad), math.sin(walker_heading_rad)
         st = self.state
-        return np.array([c * st.fx + s * st.fy, -s * st.fx + c * st.fy, st.mz])
+        return (c * st.fx + s * st.fy, -s * st.fx + c * st.fy, st.mz)

@@ -5,6 +5,7 @@ casters, and the encoders and F/T sensor with the accuracy of section 3.3.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
@@ -229,7 +230,11 @@ class WalkerPlant:
             u1 = q[4] * c0 + q[5] * c1 + q[6] * c2 + q[7] * c3
             u2 = q[8] * c0 + q[9] * c1 + q[10] * c2 + q[11] * c3
             # each axis through eq 5.3 (exact ZOH): [v, dv]+ = Ad [v, dv] + Bd u
-            nvx, nvy, nwz = vx * a00 + dvx * a01 + u0 * b0, vy * a00 + dvy * a01 + u1 * b0, wz * a00 + dwz * a01 + u2 * b0
+            nvx, nvy, nwz = (
+                vx * a00 + dvx * a01 + u0 * b0,
+                vy * a00 + dvy * a01 + u1 * b0,
+                wz * a00 + dwz * a01 + u2 * b0,
+            )
             dvx = vx * a10 + dvx * a11 + u0 * b1
             dvy = vy * a10 + dvy * a11 + u1 * b1
             dwz = wz * a10 + dwz * a11 + u2 * b1
@@ -270,7 +275,8 @@ class Sensors:
     """Encoder and F/T readings with noise and quantisation (section 3.3).
 
     The datasheet accuracies are taken as 3-sigma bounds of white Gaussian noise;
-    encoder readings are then quantised to one count.  Deterministic given ``rng``.
+    encoder readings are then quantised to one count.  Deterministic given ``rng``:
+    one reading draws four encoder then three F/T standard normals.
     """
 
     def __init__(self, cfg: SensorConfig, rng: np.random.Generator) -> None:
@@ -279,10 +285,34 @@ class Sensors:
         self._enc_sigma = cfg.encoder_accuracy_m / 3.0
         self._res = cfg.encoder_resolution_m
         self._ft_sigma = np.array([cfg.ft_force_accuracy_n, cfg.ft_force_accuracy_n, cfg.ft_torque_accuracy_nm]) / 3.0
+        self._ft_sigma_floats: list[float] = self._ft_sigma.tolist()
+
+    def _quantised(self, true_positions_m: Sequence[float], z: Sequence[float]) -> list[float]:
+        """Encoder readings from the true positions and four standard normals ``z``.
+
+        ``Generator.normal(0, sigma)`` is ``0.0 + sigma * z``; the rounding is numpy's (half to
+        even, the sign of a zero kept), in floats; a non-finite reading takes numpy's path.
+        """
+        sigma, res = self._enc_sigma, self._res
+        counts = [(p + (0.0 + sigma * v)) / res for p, v in zip(true_positions_m, z, strict=True)]
+        try:
+            return [(r if (r := round(c)) else 0.0 * c) * res for c in counts]
+        except (ValueError, OverflowError):  # NaN or infinite: round() raises, numpy does not
+            return (np.round(np.array(counts)) * res).tolist()
+
+    def _noisy_wrench(self, true_wrench: Sequence[float], z: Sequence[float]) -> list[float]:
+        """F/T reading from the true wrench and three standard normals ``z``."""
+        return [w + (0.0 + v) * s for w, v, s in zip(true_wrench, z, self._ft_sigma_floats, strict=True)]
 
     def encoders(self, true_positions_m: Array) -> Array:
-        noisy = true_positions_m + self.rng.normal(0.0, self._enc_sigma, 4)
-        return np.round(noisy / self._res) * self._res
+        z = self.rng.standard_normal(4).tolist()
+        return np.array(self._quantised(np.asarray(true_positions_m, dtype=float).tolist(), z))
 
     def wrench(self, true_wrench: Array) -> Array:
-        return true_wrench + self.rng.normal(0.0, 1.0, 3) * self._ft_sigma
+        z = self.rng.standard_normal(3).tolist()
+        return np.array(self._noisy_wrench(np.asarray(true_wrench, dtype=float).tolist(), z))
+
+    def read(self, true_positions_m: Sequence[float], true_wrench: Sequence[float]) -> tuple[Array, Array]:
+        """:meth:`encoders` then :meth:`wrench` (the same draws, one call to the generator)."""
+        z = self.rng.standard_normal(7).tolist()
+        return np.array(self._quantised(true_positions_m, z[:4])), np.array(self._noisy_wrench(true_wrench, z[4:]))
