@@ -41,6 +41,7 @@ from sim.backend import InMemoryBackend
 from sim.scenario import shipped
 from walker_qp.config import load_config, merge
 from walker_qp.controller import STAGES, Controller, make_solver
+from walker_qp.types import Command, Measurement, WalkerBackend
 
 
 def stats(us: list[float]) -> dict[str, float]:
@@ -185,16 +186,16 @@ def guard_side_by_side(cycles: int = 12000, repeats: int = 5) -> dict[str, Any]:
     }
 
 
-class _TimedBackend:
+class _TimedBackend(WalkerBackend):
     """The in-memory backend with its own calls timed (the simulator's share of a trial's cycle)."""
 
     def __init__(self, inner: InMemoryBackend) -> None:
         self.inner, self.dt_s, self.sim_s = inner, inner.dt_s, 0.0
 
-    def reset(self) -> Any:
+    def reset(self) -> Measurement:
         return self.inner.reset()
 
-    def step(self, command: Any) -> Any:
+    def step(self, command: Command) -> Measurement:
         t0 = time.perf_counter()
         m = self.inner.step(command)
         self.sim_s += time.perf_counter() - t0
@@ -235,7 +236,7 @@ def trial_speed(scenario: str = "fall_S1", repeats: int = 3) -> dict[str, Any]:
         be = _TimedBackend(InMemoryBackend(cfg, sc))
         ctl = Controller(cfg, make_solver(cfg))
         t0 = time.perf_counter()
-        run_loop(cfg, be, ctl, cycles, log=None, keep_records=True)  # type: ignore[arg-type]
+        run_loop(cfg, be, ctl, cycles, log=None, keep_records=True)
         shares.append((be.sim_s, time.perf_counter() - t0))
     sim_part, loop_wall = min(shares, key=lambda p: p[1])
     return {

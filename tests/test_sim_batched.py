@@ -74,7 +74,9 @@ def test_batched_world_is_the_interleaved_simulation_bit_for_bit() -> None:
     assert fast.plant.command_residual_mps.any()  # the residual is not trivially zero
 
 
-def reference_reading(rng: np.random.Generator, sensors: Sensors, pos: list[float], wrench: list[float]):
+def reference_reading(
+    rng: np.random.Generator, sensors: Sensors, pos: list[float], wrench: list[float]
+) -> tuple[np.ndarray, np.ndarray]:
     """The sensors' formula in numpy: noise by ``normal``, encoder counts by ``np.round``."""
     noisy = np.array(pos) + rng.normal(0.0, sensors._enc_sigma, 4)
     enc = np.round(noisy / sensors._res) * sensors._res
