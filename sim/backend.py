@@ -45,6 +45,7 @@ class SimWorld:
         self.kin = Kinematics(cfg.geometry)
         self.plant = WalkerPlant(self.kin, cfg.plant, MAX_SIM_STEP_S)
         self.patient = Patient(scenario.subject, list(scenario.segments), scenario.fall)
+        self._traj: list[tuple[float, ...]] = []  # the plant's states over one advance (reused)
         self.reset()
 
     def reset(self) -> None:
@@ -62,17 +63,19 @@ class SimWorld:
         if abs(h - plant.dt_s) > 1e-12:
             plant.retime(h)
         c0, c1, c2, c3 = np.asarray(wheel_cmd_mps, dtype=float).tolist()
-        for _ in range(n):
-            plant.step4(c0, c1, c2, c3)
-            self.t_s += h
-            x, y, psi = plant.pose_floats
-            vx, vy = plant.velocity_world_floats()
-            patient.step_xy(self.t_s, h, x, y, vx, vy, psi, plant.yaw_rate)
+        # the plant does not feel the patient (velocity-controlled drives): its n steps first, then the
+        # patient's n steps driven by them -- the same operations as interleaving the two
+        traj = self._traj
+        traj.clear()
+        plant.advance(c0, c1, c2, c3, n, traj)
+        self.t_s = patient.run(self.t_s + h, h, traj)
 
     def measure(self) -> Measurement:
         """Noisy encoder and F/T readings now."""
-        wrench = self.patient.wrench_base(self.plant.pose_floats[2])
-        return Measurement(self.t_s, self.sensors.encoders(self.plant.wheel_positions_m), self.sensors.wrench(wrench))
+        pl = self.plant
+        wrench = self.patient.wrench_base_floats(pl.pose_floats[2])
+        encoders, ft = self.sensors.read(pl.wheel_positions_floats, wrench)
+        return Measurement(self.t_s, encoders, ft)
 
     def truth(self) -> dict[str, Any]:
         """Ground truth for the cycle log and the ch. 8 metrics."""
@@ -80,13 +83,13 @@ class SimWorld:
         return {
             "walker_pose": list(pl.pose_floats),
             "walker_velocity_world": list(pl.velocity_world_floats()),
-            "wheel_speeds_mps": pl.wheel_speeds_mps.tolist(),
-            "alphas_rad": pl.alphas_rad.tolist(),
-            "torso_m": st.torso_m.tolist(),
+            "wheel_speeds_mps": list(pl.wheel_speeds_floats()),
+            "alphas_rad": list(pl.alphas_floats),
+            "torso_m": [st.tx, st.ty],
             "falling": st.falling,
             "fallen": st.fallen,
-            "fall_excursion_m": st.fall_excursion_m,
-            "interaction_force_n": st.interaction_force_n.tolist(),
+            "fall_excursion_m": st.e,
+            "interaction_force_n": [st.fx, st.fy],
             # the harnessed patient (sim/patient.py): outcome from the torso's state
             "outcome": st.outcome,
             "caught": st.caught,
