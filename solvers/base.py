@@ -151,7 +151,8 @@ class Solution:
     iterations
         Iterations used (0 if unknown).
     build_time, solve_time
-        Seconds spent building/updating the backend's workspace and solving.
+        Seconds spent building/updating the backend's workspace and solving, on the calling
+        thread's CPU clock (:func:`timed`).
     extras
         Backend-specific details (duals, raw status codes, ...).
     """
@@ -166,7 +167,7 @@ class Solution:
 
     @property
     def total_time(self) -> float:
-        """``build_time + solve_time`` [s] (what the safety filter's deadline applies to)."""
+        """``build_time + solve_time`` [s] (what the safety filter's deadline applies to; CPU time: :func:`timed`)."""
         return self.build_time + self.solve_time
 
 
@@ -224,8 +225,19 @@ def not_found(n: int, status: str, **kw: Any) -> Solution:
 
 
 def timed() -> float:
-    """Monotonic clock for solve timing [s]."""
-    return time.perf_counter()
+    """The clock every backend times its build and solve on [s]: the calling thread's CPU time.
+
+    ``qp.solve_deadline_us`` (the safety filter's check of :attr:`Solution.total_time`) is there
+    to reject a solver that works too long on a cycle's QP: iterations, a stalled active set.
+    Time the control thread spends *not running* inside the call (preempted by another process,
+    or waiting for the interpreter lock while the log writer or the CAN threads run) says
+    nothing about the solve, and a correct solution delayed by it is still correct: lateness is
+    the real-time loop's own figure (late SYNCs are the ``deadline`` fault, ``late_cycles``).
+    On the wall clock the default 200 Hz run rejected 10 correct solves on an idle machine
+    (871 us wall for a solve of ~60 us CPU); on the thread's CPU clock none (issue #13).
+    ``clock_gettime(CLOCK_THREAD_CPUTIME_ID)``, 1 ns resolution, ~0.5-1.6 us a call.
+    """
+    return time.thread_time()
 
 
 @contextlib.contextmanager

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from time import perf_counter
 from typing import Any
 
 import cvxpy as cp
 import numpy as np
 
-from solvers.base import INF, Backend, Problem, Solution, not_found
+from solvers.base import INF, Backend, Problem, Solution, not_found, timed
 
 #: Solver settings per cvxpy solver name when the caller gives none: tight, so
 #: the re-solve can serve as a reference (CLARABEL's defaults are 1e-8).
@@ -43,7 +42,7 @@ class CvxpyBackend(Backend):
         self.settings = settings
 
     def solve(self, problem: Problem) -> Solution:
-        t0 = perf_counter()
+        t0 = timed()
         x = cp.Variable(problem.n)
         l, u, A = problem.l, problem.u, problem.A
         cons = []
@@ -58,12 +57,12 @@ class CvxpyBackend(Backend):
             cons.append(A[lo] @ x >= l[lo])
         p_sym = 0.5 * (problem.P + problem.P.T)
         prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(x, cp.psd_wrap(p_sym)) + problem.q @ x), cons)
-        t1 = perf_counter()
+        t1 = timed()
         try:
             prob.solve(solver=self.solver, **self.settings)
         except cp.error.SolverError as e:
-            return not_found(problem.n, f"solver error: {e}", build_time=t1 - t0, solve_time=perf_counter() - t1)
-        t2 = perf_counter()
+            return not_found(problem.n, f"solver error: {e}", build_time=t1 - t0, solve_time=timed() - t1)
+        t2 = timed()
         kw: dict[str, Any] = {"build_time": t1 - t0, "solve_time": t2 - t1}
         stats = prob.solver_stats
         if stats is not None and stats.num_iters is not None:

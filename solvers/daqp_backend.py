@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import math
-from time import perf_counter
 from typing import Any, ClassVar
 
 import daqp
 import numpy as np
 
-from solvers.base import Backend, Problem, Solution, not_found
+from solvers.base import Backend, Problem, Solution, not_found, timed
 
 #: DAQP sense flags (``daqp.solve`` docstring).
 SENSE_INEQUALITY = 0
@@ -109,7 +108,7 @@ class DAQPBackend(Backend):
 
     # -- solve ------------------------------------------------------------------------------
     def solve(self, problem: Problem) -> Solution:
-        t0 = perf_counter()
+        t0 = timed()
         retried = False
         flag = 1
         if self._model is None or self._shape != (problem.m, problem.n):
@@ -119,7 +118,7 @@ class DAQPBackend(Backend):
                 self._update(problem)
             except (ValueError, TypeError, BufferError):  # non-contiguous or odd dtype: start afresh
                 flag = self._setup(problem)
-        t1 = perf_counter()
+        t1 = timed()
         x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, {})
         if exitflag < 1 or x is None or not math.isfinite(x @ x):
             # a warm start can cycle or stall: one cold retry from the same data
@@ -128,7 +127,7 @@ class DAQPBackend(Backend):
             flag = self._setup(problem)
             x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, {})
             if exitflag < 1 or x is None or not math.isfinite(x @ x):
-                t2 = perf_counter()
+                t2 = timed()
                 self.reset()
                 return not_found(
                     problem.n,
@@ -138,7 +137,7 @@ class DAQPBackend(Backend):
                     solve_time=t2 - t1,
                     extras={"exitflag": int(exitflag), "retried": True},
                 )
-        t2 = perf_counter()
+        t2 = timed()
         return Solution(
             True,
             x,

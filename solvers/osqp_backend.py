@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from time import perf_counter
 from typing import Any, ClassVar
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from solvers.base import INF, Backend, Problem, Solution, not_found, silenced_c_stdout
+from solvers.base import INF, Backend, Problem, Solution, not_found, silenced_c_stdout, timed
 
 #: OSQP status values (osqp >= 1.0, ``osqp.SolverStatus``).
 SOLVED, SOLVED_INACCURATE = 1, 2
@@ -126,7 +125,7 @@ class OSQPBackend(Backend):
         self._u[self._u >= INF] = self._inf
 
     def solve(self, problem: Problem) -> Solution:
-        t0 = perf_counter()
+        t0 = timed()
         if self._solver is None or self._shape != (problem.m, problem.n):
             self._setup(problem)
         else:
@@ -135,13 +134,13 @@ class OSQPBackend(Backend):
         assert self._solver is not None
         if self.warm_start and self._x_good is not None:
             self._solver.warm_start(x=self._x_good, y=self._y_good)
-        t1 = perf_counter()
+        t1 = timed()
         if self.quiet and self.options.get("polishing"):
             with silenced_c_stdout():  # osqp/osqp#785: "Polishing not needed ..." despite verbose=False
                 res = self._solver.solve(raise_error=False)
         else:
             res = self._solver.solve(raise_error=False)
-        t2 = perf_counter()
+        t2 = timed()
         info = res.info
         kw: dict[str, Any] = {"iterations": int(info.iter), "build_time": t1 - t0, "solve_time": t2 - t1}
         ok = info.status_val == SOLVED or (self.accept_inaccurate and info.status_val == SOLVED_INACCURATE)

@@ -13,14 +13,13 @@ leaves them out, to show the solver at its own defaults).
 from __future__ import annotations
 
 import warnings
-from time import perf_counter
 from typing import Any
 
 import numpy as np
 import qpsolvers
 import scipy.sparse as sp
 
-from solvers.base import INF, Backend, Problem, Solution, SolverNotAvailableError, not_found
+from solvers.base import INF, Backend, Problem, Solution, SolverNotAvailableError, not_found, timed
 
 #: qpsolvers solver name -> pip requirement (for the "not installed" message).
 PIP_NAMES: dict[str, str] = {
@@ -221,10 +220,10 @@ class QpsolversBackend(Backend):
         return qpsolvers.Problem(Pm, np.array(problem.q, dtype=float), Gm, hm, Ae, be)
 
     def solve(self, problem: Problem) -> Solution:
-        t0 = perf_counter()
+        t0 = timed()
         qp = self.to_qpsolvers(problem)
         init = self._x_prev if self.warm_start and self._x_prev is not None else None
-        t1 = perf_counter()
+        t1 = timed()
         try:
             with warnings.catch_warnings():  # wrappers' deprecation noise (e.g. osqp's raise_error)
                 warnings.simplefilter("ignore", DeprecationWarning)
@@ -232,8 +231,8 @@ class QpsolversBackend(Backend):
                 sol = qpsolvers.solve_problem(qp, solver=self.solver, initvals=init, **self.settings)
         except Exception as e:  # solver-specific errors (ValueError, solver exceptions)
             self._x_prev = None
-            return not_found(problem.n, f"{type(e).__name__}: {e}", build_time=t1 - t0, solve_time=perf_counter() - t1)
-        t2 = perf_counter()
+            return not_found(problem.n, f"{type(e).__name__}: {e}", build_time=t1 - t0, solve_time=timed() - t1)
+        t2 = timed()
         kw = {"build_time": t1 - t0, "solve_time": t2 - t1}
         iters = _iterations(sol.extras)
         if not sol.found or sol.x is None or not np.all(np.isfinite(sol.x)):
