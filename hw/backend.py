@@ -227,6 +227,7 @@ class CanBackend(WalkerBackend):
         self._estop_bits = -1
         self._hb_next = -math.inf
         self._chronic: dict[str, int] = {}
+        self._chronic_seq: dict[str, int] = {}  # a chronic frame's receive count when last missed
         self.nonfinite_commands = 0
         self.boot: dict[str, Any] = {}
 
@@ -258,12 +259,12 @@ class CanBackend(WalkerBackend):
 
         A frame missing three cycles in a row is no longer waited for (a silent
         node must not slow every cycle by the timeout); it is waited for again
-        as soon as one arrives.
+        as soon as one arrives, whenever it arrives (:meth:`_chronic_now`).
         """
         self._late_now = False
         if self.pacer is not None:
             self._late_now = self.pacer.wait() > self.c.late_after_s
-        expected = [n for n in self.required if self._chronic.get(n, 0) < 3]
+        expected = [n for n in self.required if not self._chronic_now(n)]
         self.receiver.expect(expected)
         self.receiver.on_sync()
         self._syncs += 1
@@ -294,9 +295,25 @@ class CanBackend(WalkerBackend):
         for n in self.required:
             if n in missing:
                 self._chronic[n] = self._chronic.get(n, 0) + 1
+                self._chronic_seq[n] = self.receiver.latest[n].seq
             elif self._arrived(n):
                 self._chronic.pop(n, None)
         return not missing
+
+    def _chronic_now(self, name: str) -> bool:
+        """``name`` has been missing three cycles in a row and no frame of it arrived since.
+
+        A frame that arrived after its cycle's wait (late, not missing) ends it: before, only a
+        frame inside the wait did, and a chronic frame is not waited for, so once every required
+        frame had been late three times in a row (a burst of load at 1 kHz) none was waited for
+        again and the 1 kHz start-up failed with every node answering (issue #13).
+        """
+        if self._chronic.get(name, 0) < 3:
+            return False
+        if self.receiver.latest[name].seq != self._chronic_seq.get(name):
+            self._chronic.pop(name, None)
+            return False
+        return True
 
     def _answer_seq(self) -> int | None:
         """The simulated node's answer count before this SYNC, when it answers SYNCs in this process."""

@@ -41,6 +41,7 @@ from hw.cia import (
     CW_ENABLE_OPERATION,
     CW_HALT,
     CW_SHUTDOWN,
+    NMT_NAMES,
     NMT_OPERATIONAL,
     NMT_RESET_COMM,
     NMT_START,
@@ -82,6 +83,7 @@ class Master:
         self.stop_ramp_cycles = 0
         self.sdo_retries = 0
         self.last_sdo_error = ""
+        self.waiting_for: list[str] = []  # the enable phase's unmet conditions, last cycle (failure())
 
     # -- start-up -----------------------------------------------------------------------------------
     def start(self) -> dict[str, Any]:
@@ -98,6 +100,7 @@ class Master:
         deadline = time.monotonic() + b.c.boot_timeout_s
         t0 = time.monotonic()
         self.started_boot = {}
+        self.waiting_for = []
         self._boot0 = {n.name: b.receiver.latest[self.hb[n.name]].bootups for n in self.nodes}
         self.nmt_sent = True
         for n in self.nodes:
@@ -105,6 +108,7 @@ class Master:
         first_sync = b._syncs
         n_drives = len(b.rpdo1)
         while len(self.started_boot) < len(self.nodes):
+            self.waiting_for = [f"{n.name} boot-up" for n in self.nodes if n.name not in self.started_boot]
             if time.monotonic() >= deadline:
                 raise HardwareError(self.failure())
             self._serve_bootups()
@@ -117,12 +121,8 @@ class Master:
         while True:
             self._serve_bootups()
             states = [b._drive_state(i) for i in range(n_drives)]
-            enabled = all(s == "operation_enabled" for s in states) and b._fresh(b.required)
-            heard = all(
-                b.receiver.latest[h].seq > 0 and (b.receiver.latest[h].values or {}).get("NMTState") == NMT_OPERATIONAL
-                for h in self.hb.values()
-            )
-            if enabled and heard and len(self.started_boot) == len(self.nodes):
+            self.waiting_for = self._unmet(states)
+            if not self.waiting_for:
                 break
             if time.monotonic() >= deadline:
                 raise HardwareError(self.failure())
@@ -136,6 +136,23 @@ class Master:
             "sdo_retries": self.sdo_retries,
             "nmt_starts": dict(self.starts),
         }
+
+    def _unmet(self, states: list[str]) -> list[str]:
+        """What the enable phase still waits for (empty: every node is up), each named for the operator."""
+        b = self.b
+        out = [f"{d.name} {s}" for d, s in zip(b.codec.drives, states, strict=True) if s != "operation_enabled"]
+        stale = [n for n in b.required if not b._arrived(n)]
+        if stale:
+            out.append(f"this cycle's {', '.join(stale)}")
+        for name, h in self.hb.items():
+            buf = b.receiver.latest[h]
+            nmt = (buf.values or {}).get("NMTState")
+            if buf.seq == 0:
+                out.append(f"{name} heartbeat")
+            elif nmt != NMT_OPERATIONAL:
+                out.append(f"{name} heartbeat 'operational' (says {NMT_NAMES.get(int(nmt or 0), nmt)})")
+        out += [f"{n.name} boot-up" for n in self.nodes if n.name not in self.started_boot]
+        return out
 
     def _serve_bootups(self) -> None:
         """Configure and start every required node whose boot-up message arrived since it was last started."""
@@ -200,6 +217,10 @@ class Master:
             err += f"; {self.sdo_retries} SDO configuration(s) not answered (last: {self.last_sdo_error})"
         if b.port.tx_errors:
             err += f"; {b.port.tx_errors} failed sends ({b.port.last_tx_error})"
+        if self.waiting_for:
+            err += f"; still waiting for: {'; '.join(self.waiting_for)}"
+        if b.pacer is not None and b.pacer.late_cycles:
+            err += f"; {b.pacer.late_cycles} of {b.pacer.cycles} SYNCs sent late"
         return (
             f"CAN start-up failed within {b.c.boot_timeout_s:.1f} s on {b.label}{err}: "
             + "; ".join(parts)

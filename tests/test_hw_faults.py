@@ -16,6 +16,7 @@ from sim.scenario import scenario_from_dict
 from sim.walker_node import SimCanNode
 from walker_qp.config import WalkerConfig, merge
 from walker_qp.controller import FAULT_BITS, STOP_FAULTS, Controller, make_solver
+from walker_qp.types import Command
 
 CFG = merge(WalkerConfig(), {"qp": {"solve_deadline_us": 1e6}, "can": {"rx_timeout_s": 0.5}})
 SCENARIO = scenario_from_dict({"seed": 5, "duration_s": 4.0, "subject": {"name": "S1"},
@@ -235,3 +236,29 @@ def test_watchdog_without_latching_reports_only_while_the_condition_holds():
     wd_latched.arm(0.0, rx)
     wd_latched.evaluate(5.0, rx)
     assert set(wd_latched.evaluate(1.0, rx).faults) >= {"drive_silent", "stale"}
+
+
+def test_a_frame_that_stopped_being_waited_for_is_waited_for_again_once_one_arrives_late():
+    """A frame missing three cycles in a row is no longer waited for; one arriving *after* its cycle's
+    wait (late, as at 1 kHz under load) must end that.  Before, only an arrival inside a wait did -- but a
+    frame no longer waited for has no wait, so once every required frame had been late three times the
+    1 kHz start-up never saw a cycle with all of them and failed with every node answering (issue #13)."""
+    b = virtual("chronic")
+    expected: list[set[str]] = []
+    real_expect = b.receiver.expect
+    b.receiver.expect = lambda names: (expected.append(set(names)), real_expect(names))[1]  # type: ignore[method-assign]
+    name = "Drive1_TPDO1"
+    try:
+        b.reset()
+        b.node.faults.drop_every[name] = 1  # every frame of it lost: missing each cycle
+        idle = Command(0.0, np.zeros(4), np.zeros(3))
+        for _ in range(5):
+            b.step(idle)
+        assert all(name in e for e in expected[-5:-2]) and name not in expected[-1]  # no longer waited for
+        buf = b.receiver.latest[name]
+        buf.seq += 1  # one arrives between this cycle's wait and the next SYNC (too late for its cycle)
+        buf.stamp = b.clock()
+        b.step(idle)
+        assert name in expected[-1]  # waited for again
+    finally:
+        b.close()
