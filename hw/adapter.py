@@ -18,7 +18,8 @@ E2E protected; this module reads all of that from it:
 
 Parts: :class:`Codec` (the DBC with cantools), :class:`Receiver` (the python-can
 listener: decode, then :class:`hw.inbox.Inbox` checks and stores) and
-:class:`CanPort` (transmit, and the notifier).  The traffic log is
+:class:`CanPort` (transmit, and the notifier), and :class:`FastVirtualBus` (python-can's
+in-process ``virtual`` bus with a cheap per-receiver copy).  The traffic log is
 :mod:`hw.canlog`; the ``canopen`` stack (SDO, NMT) reaches the bus only through
 :meth:`CanPort.send_id` (:mod:`hw.sdo`).
 """
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -35,6 +37,7 @@ from typing import Any
 
 import can
 import cantools
+from can.interfaces.virtual import VirtualBus
 
 from hw.canlog import CanLog
 from hw.cia import (  # noqa: F401  (re-exported: the adapter was their home)
@@ -472,3 +475,45 @@ class CanPort:
                     self.log.stop()
             finally:
                 self.bus.shutdown()
+
+
+class FastVirtualBus(VirtualBus):
+    """python-can's in-process ``virtual`` bus, with a cheap copy of each frame per receiver.
+
+    :meth:`can.interfaces.virtual.VirtualBus.send` gives every receiver ``copy.deepcopy`` of the
+    message: 31 us a frame on this machine (load 8) against 5.5 us for a new
+    :class:`can.Message` with the same fields, which is what this ``send`` makes -- the same
+    identifier, flags, DLC, payload (copied), timestamp, channel and ``is_rx`` as python-can's.
+    On the virtual bus the simulated walker lives in the controller's process, so every frame is
+    copied on the interpreter lock the control thread needs: at 1 kHz about 26 frames a cycle,
+    ~0.65 ms of the 1 ms period in deep copies alone (issue #13).  Everything else (queues,
+    channels, receive, shutdown) is python-can's own.
+    """
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        all_sent = True
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            copy = can.Message(
+                timestamp=timestamp,
+                arbitration_id=msg.arbitration_id,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                channel=self.channel_id,
+                dlc=msg.dlc,
+                data=bytearray(msg.data),
+                is_fd=msg.is_fd,
+                is_rx=bus_queue is not self.queue,
+                bitrate_switch=msg.bitrate_switch,
+                error_state_indicator=msg.error_state_indicator,
+            )
+            try:
+                bus_queue.put(copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")

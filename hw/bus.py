@@ -19,7 +19,7 @@ from typing import Any
 
 import can
 
-from hw.adapter import Codec
+from hw.adapter import Codec, FastVirtualBus
 from walker_qp.config import CanConfig
 from walker_qp.errors import HardwareError
 
@@ -189,6 +189,9 @@ def open_bus(spec: BusSpec) -> can.BusABC:
     else:
         kwargs.setdefault("receive_own_messages", False)
     try:
+        if spec.interface == "virtual" and spec.context is None:
+            kwargs.pop("interface")
+            return FastVirtualBus(**kwargs)
         return can.Bus(**kwargs)
     except can.CanInterfaceNotImplementedError as e:
         raise HardwareError(

@@ -301,3 +301,47 @@ def test_frames_under_own_identifiers_and_udp_echoes():
     forged = CODEC.encode("Drive1_RPDO1", {"Controlword": 0x0F, "TargetVelocity": 0.9}, 1)
     rx.on_message_received(can.Message(arbitration_id=0x201, data=forged, is_extended_id=False))
     assert rx.foreign_own == 1 and rx.foreign_own_ids == {0x201} and rx.unknown == 0
+
+
+def test_the_fast_virtual_bus_delivers_what_python_cans_virtual_bus_delivers():
+    """hw.bus.FastVirtualBus (a cheap copy per receiver instead of a deep copy, issue #13) hands every
+    receiver the same frames, field by field, as python-can's own VirtualBus, and a copy of the payload."""
+    from can.interfaces.virtual import VirtualBus
+
+    from hw.bus import BusSpec, FastVirtualBus, open_bus
+
+    fast = open_bus(BusSpec("virtual", "fastcopy", None, None, ()))
+    assert isinstance(fast, FastVirtualBus)
+    ref = can.Bus(interface="virtual", channel="fastcopy", receive_own_messages=False)
+    rx = can.Bus(interface="virtual", channel="fastcopy")
+    frames = [
+        can.Message(arbitration_id=0x181, data=bytes(range(8)), is_extended_id=False),
+        can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02", is_extended_id=True),
+        can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=1, is_extended_id=False),
+        can.Message(arbitration_id=0x20000004, is_error_frame=True, data=bytes(8)),
+        can.Message(arbitration_id=0x123, data=bytes(range(64)), is_fd=True, bitrate_switch=True,
+                    error_state_indicator=True, is_extended_id=False),
+    ]
+    fields = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc", "data",
+              "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+    try:
+        for msg in frames:
+            ref.send(msg)
+            want = rx.recv(1.0)
+            fast.send(msg)
+            payload = bytearray(msg.data)
+            msg.data[:] = bytes(len(msg.data))  # the sender reuses its buffer: the receiver keeps its copy
+            got = rx.recv(1.0)
+            assert got is not None and want is not None
+            assert {f: getattr(got, f) for f in fields} == {f: getattr(want, f) for f in fields}
+            assert got.data == payload and got.data is not msg.data
+            assert abs(got.timestamp - want.timestamp) < 1.0
+        assert rx.recv(0.0) is None  # nothing extra
+        own = []  # what the fast bus received: the reference bus's frames only, never its own
+        while (m := fast.recv(0.0)) is not None:
+            own.append(m)
+        assert len(own) == len(frames)
+    finally:
+        for b in (fast, ref, rx):
+            b.shutdown()
+    assert isinstance(fast, VirtualBus)
