@@ -10,6 +10,9 @@ import numpy as np
 
 from solvers.base import Backend, Problem, Solution, not_found, timed
 
+#: ``info`` of a solve that was not run (set-up failed); typed, so ``info.get`` type-checks.
+_NO_INFO: dict[str, Any] = {}
+
 #: DAQP sense flags (``daqp.solve`` docstring).
 SENSE_INEQUALITY = 0
 SENSE_EQUALITY = 5
@@ -119,13 +122,13 @@ class DAQPBackend(Backend):
             except (ValueError, TypeError, BufferError):  # non-contiguous or odd dtype: start afresh
                 flag = self._setup(problem)
         t1 = timed()
-        x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, {})
+        x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, _NO_INFO)
         if exitflag < 1 or x is None or not math.isfinite(x @ x):
             # a warm start can cycle or stall: one cold retry from the same data
             retried = True
             self.cold_retries += 1
             flag = self._setup(problem)
-            x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, {})
+            x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, _NO_INFO)
             if exitflag < 1 or x is None or not math.isfinite(x @ x):
                 t2 = timed()
                 self.reset()
