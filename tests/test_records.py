@@ -83,6 +83,19 @@ def consecutive(cycles: list[dict]) -> bool:
     return [c["cycle"] for c in cycles] == list(range(len(cycles)))
 
 
+def accounted(cycles: list[dict], rep: ReadReport) -> int:
+    """Cycles missing from a real-time log, each a visible gap (a counted drop, never a silent one).
+
+    A real-time run drops a record rather than wait for a writer the machine starves of CPU;
+    the cycles left are in order and every hole is one the MCAP sequence numbers show.
+    """
+    idx = [c["cycle"] for c in cycles]
+    assert idx[0] == 0 and all(b > a for a, b in zip(idx, idx[1:])), "cycles out of order or repeated"
+    holes = idx[-1] + 1 - len(idx)
+    assert rep.missing >= holes
+    return holes
+
+
 def test_sigkill_at_random_moments_leaves_a_readable_log_within_the_loss_bound(tmp_path: Path):
     runs = [start(tmp_path / f"k{i}", "--backend", "memory", "--realtime", "--duration", "60") for i in range(2)]
     for i, (p, log) in enumerate(runs):  # two runs side by side, killed at different random moments
@@ -94,7 +107,8 @@ def test_sigkill_at_random_moments_leaves_a_readable_log_within_the_loss_bound(t
         assert rc == -signal.SIGKILL
         rep = ReadReport()
         cycles = read_cycles(log, rep)
-        assert not rep.complete and len(cycles) >= 20 and consecutive(cycles)
+        assert not rep.complete and len(cycles) >= 20
+        accounted(cycles, rep)
         loss_s = t_kill - cycles[-1]["wall_time_s"]
         print(f"SIGKILL run {i}: {len(cycles)} cycles readable, the last one {loss_s * 1e3:.0f} ms before the kill "
               f"(bound: flush period {FLUSH_PERIOD_S * 1e3:.0f} ms + backlog)")
@@ -132,15 +146,18 @@ def test_stop_signals_ramp_to_rest_then_write_the_summary(tmp_path: Path):
         assert summary["stopped_by"] == name and summary["stop_signals"] == len(sigs)
         rep = ReadReport()
         cycles = read_cycles(log, rep)
-        assert rep.complete and consecutive(cycles) and len(cycles) == summary["cycles"]
+        assert rep.complete and len(cycles) + summary["log_dropped"] == summary["cycles"]
+        assert accounted(cycles, rep) == summary["log_dropped"] == rep.missing
         (logged,) = list(read_messages(log, SUMMARY_TOPIC))
         assert logged["stopped_by"] == name and logged["cycles"] == summary["cycles"]
         ramp = [c for c in cycles if "stop_requested" in c["faults"]]
         assert 1 <= len(ramp) <= stop_ramp_cycles(SLOW) and ramp[-1] is cycles[-1]
         assert cycles[-1]["u_cmd"] == [0.0, 0.0, 0.0]  # at rest
-        u = np.array([cycles[cycles.index(ramp[0]) - 1]["u_cmd"], *[c["u_cmd"] for c in ramp]])
+        seq = [cycles[cycles.index(ramp[0]) - 1], *ramp]
+        u = np.array([c["u_cmd"] for c in seq])
+        gap = np.diff([c["cycle"] for c in seq])  # 1 unless the log dropped records in between
         dv = np.hypot(*np.diff(u[:, :2], axis=0).T)
-        assert np.all(dv <= SLOW.control.decel_mps2 * SLOW.dt_s * (1 + 1e-9))  # the deceleration bound
+        assert np.all(dv <= SLOW.control.decel_mps2 * SLOW.dt_s * gap * (1 + 1e-9))  # the deceleration bound
 
 
 def test_the_command_line_keeps_its_stop_handlers_to_the_end():
@@ -225,6 +242,38 @@ def test_power_cut_at_any_byte_reads_a_prefix(tmp_path: Path, capsys: pytest.Cap
             assert got == full[: len(got)]
             seen = max(seen, len(got))
     assert seen > 0.8 * len(full)
+
+
+def test_a_hung_fsync_delays_durability_never_the_writer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """fsync runs on its own thread: while one hangs, a real-time writer keeps taking every record."""
+    import threading
+
+    import walker_qp.cyclelog as cyclelog
+
+    release, entered = threading.Event(), threading.Event()
+    real_fsync = os.fsync
+
+    def hung_fsync(fd: int) -> None:  # a disk that takes as long as the test wants for one sync
+        entered.set()
+        release.wait(30.0)
+        real_fsync(fd)
+
+    monkeypatch.setattr(cyclelog.os, "fsync", hung_fsync)
+    w = CycleLogWriter(tmp_path / "hung.mcap", rate_hz=200.0, realtime=True, fsync=True)
+    n = 20 * w.capacity  # far more than the queue holds while the sync hangs
+    t_end = time.monotonic() + 20.0
+    for i in range(n):
+        w.write(CYCLE_TOPIC, i * 0.005, {"cycle": i})
+        if i == 2 * w.chunk_records:
+            assert entered.wait(10.0)  # a sync is in flight and hangs from here on
+        while w.written < i + 1 and time.monotonic() < t_end:  # the writer takes each record
+            time.sleep(0.001)
+    try:
+        assert w.written == n and w.dropped == 0 and not release.is_set()
+    finally:
+        release.set()
+        w.close()
+    assert w.error is None and len(read_cycles(tmp_path / "hung.mcap")) == n
 
 
 def test_slow_disk_counts_drops_and_never_blocks_the_caller(tmp_path: Path):

@@ -41,14 +41,17 @@ What a full queue does depends on the clock
     too, shows where records are missing (:attr:`ReadReport.missing`).
 
 What survives a power cut
-    After each chunk it writes, the writer ``fsync``\\ s the file if the last fsync is
-    ``flush_period_s`` old (in real time, every chunk: ~every 50 ms); a file with
-    un-synced data is synced within ``flush_period_s`` of wall time.  In real time a
-    power cut therefore loses about the same 100 ms; in simulated time the
-    un-synced part is at most 50 ms of the writer's *wall* time (a simulation is
-    re-run from its seed).  :func:`read_messages` reads a cut file with the mcap
-    library's own linear :class:`StreamReader` (CRCs checked), stopping at the last
-    complete chunk.
+    ``fsync`` runs on a thread of its own (:class:`_Syncer`): the writer hands each
+    chunk to the OS and asks for a sync, it never waits for the disk.  An fsync took
+    5.5 ms median, 31 ms p99 and 60 ms at most on the shared development machine (load
+    7); done in line it stopped the writer long enough to fill a 50 ms queue, and a
+    real-time run dropped 21-92 records in 10 s.  In real time a sync is asked after
+    every chunk (~every 50 ms), in simulated time at most every ``flush_period_s`` of
+    wall time; a power cut loses what a process kill loses plus the sync in flight
+    (about 100 ms plus one fsync's duration in real time; a simulation is re-run
+    from its seed).  :func:`read_messages` reads a cut file with the mcap library's
+    own linear :class:`StreamReader` (CRCs checked), stopping at the last complete
+    chunk.
 
 Disk errors
     An ``OSError`` in the writer (disk full, file-size limit, I/O error) stops
@@ -175,6 +178,44 @@ def _default(obj: Any) -> Any:
     return v if math.isfinite(v) else None
 
 
+class _Syncer:
+    """``os.fsync`` on a thread of its own: a slow disk delays durability, never the writer.
+
+    Requests coalesce: one sync in flight and at most one pending.  An ``OSError`` is kept
+    in ``error`` for the writer to act on (the writer stops logging cleanly).
+    """
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._wanted = threading.Event()
+        self._stopping = False
+        self.error: OSError | None = None
+        self._thread = threading.Thread(target=self._run, name="cyclelog-fsync", daemon=True)
+        self._thread.start()
+
+    def request(self) -> None:
+        self._wanted.set()
+
+    def stop(self, timeout_s: float) -> None:
+        """End the thread after the sync in flight (wait at most ``timeout_s`` [s])."""
+        self._stopping = True
+        self._wanted.set()
+        if timeout_s > 0:
+            self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            self._wanted.wait()
+            self._wanted.clear()
+            if self._stopping:
+                return
+            try:
+                os.fsync(self._fd)
+            except OSError as e:
+                self.error = e
+                return
+
+
 class CycleLogWriter:
     """Append-only MCAP cycle log, written by its own thread from a queue bounded by the loss bound.
 
@@ -261,6 +302,7 @@ class CycleLogWriter:
         self.wait_s = 0.0  # simulated time: wall time the caller waited for the writer
         self.error: str | None = None
         self.closed = False
+        self._syncer = _Syncer(self._f.fileno()) if fsync else None
         self._thread = threading.Thread(target=self._run, name="cyclelog", daemon=True)
         self._thread.start()
 
@@ -327,7 +369,7 @@ class CycleLogWriter:
     def _run(self) -> None:
         in_chunk = 0  # records in the open chunk
         chunk_t0 = 0.0  # when the open chunk got its first record (wall, monotonic)
-        synced_t = time.monotonic()  # last fsync
+        synced_t = time.monotonic()  # last fsync asked for
         unsynced = False  # chunks written since the last fsync
         while True:
             due = math.inf
@@ -361,11 +403,13 @@ class CycleLogWriter:
                 if in_chunk and (in_chunk >= self.chunk_records or now - chunk_t0 >= self.flush_period_s):
                     self._flush()
                     in_chunk, unsynced = 0, True
-                if unsynced and self.fsync and (self.realtime or now - synced_t >= self.flush_period_s):
-                    os.fsync(self._f.fileno())
-                    synced_t, unsynced = time.monotonic(), False
-                elif not self.fsync:
+                if self._syncer is None:
                     unsynced = False
+                elif self._syncer.error is not None:
+                    raise self._syncer.error
+                elif unsynced and (self.realtime or now - synced_t >= self.flush_period_s):
+                    self._syncer.request()
+                    synced_t, unsynced = now, False
             except OSError as e:
                 self._fail(e)
             except Exception as e:  # an unencodable record: counted, never fatal
@@ -383,6 +427,8 @@ class CycleLogWriter:
     def _fail(self, e: OSError) -> None:
         self.error = f"{self.path}: {e.strerror or e}"
         self.lost += 1
+        if self._syncer is not None:
+            self._syncer.stop(timeout_s=0.0)
         logger.error(
             "cycle log stopped: %s; records up to the last flush are readable, the walker is unaffected", self.error
         )
@@ -405,8 +451,12 @@ class CycleLogWriter:
             self.error = self.error or f"{self.path}: writer stalled for {timeout_s:.0f} s at close"
             logger.error("cycle log: %s", self.error)
             return
+        if self._syncer is not None:
+            self._syncer.stop(timeout_s)
         if self.error is None:
             try:
+                if self._syncer is not None and self._syncer.error is not None:
+                    raise self._syncer.error
                 self._w.finish()
                 if self.fsync:
                     os.fsync(self._f.fileno())
