@@ -21,12 +21,12 @@ CFG = WalkerConfig()
 
 # -- support law ----------------------------------------------------------------------
 
-def test_default_damping_is_the_critical_damping_of_the_held_walker():
-    """b0 + b + b_i = 2 sqrt(M0 (K + K_i)): 349 N s/m from the thesis's M0 = b0 = 60, K_i = 150 (ch. 5)."""
+def test_critical_damping_of_the_held_walker():
+    """b0 + b + b_i = 2 sqrt(M0 (K + K_i)): 349 N s/m from the thesis's M0 = b0 = 60, K_i = 150 (ch. 5).
+    (The default hold damping is no longer this: tunnel.rest_damping, tests/test_support_law.py.)"""
     adm, tun, inter = CFG.admittance, CFG.tunnel, CFG.interaction
     b = critical_damping(adm.mass_kg, adm.damping_ns_m, tun.stiffness_n_m, inter.stiffness_n_m, inter.damping_ns_m)
     assert b == pytest.approx(2 * math.sqrt(60 * 750) - 75, rel=1e-12)
-    assert tun.damping_ns_m == pytest.approx(b, abs=0.5)
     # the whole loop of eq 5.9 (admittance + tunnel + platform eq 5.6): the tunnel pair is critically
     # damped (a double real pole within 3 %), the platform pair stays three times faster
     pl = CFG.plant

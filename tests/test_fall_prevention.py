@@ -95,13 +95,14 @@ def tunnel_inputs(rng: np.random.Generator, force_scale: float, spread: float = 
 def test_qp_with_tunnel_reproduces_closed_form_when_no_limit_binds():
     """Eqs 7.26-7.29 discretised: with small forces nothing binds, and the command is the
     tunnel-law velocity plus 1/(1 + rho) of the user's disagreement with it (the stated
-    meaning of the dimensionless qp.tunnel_weight rho)."""
+    meaning of the dimensionless qp.tunnel_weight rho).  Held-walker states: the hold's damping
+    (tunnel.rest_damping, 4158 N s/m) makes 80 N at 0.019 m/s, so the velocities are +-0.02 m/s."""
     rng = np.random.default_rng(1)
     sf = SafetyFilter(CFG, solvers.get_backend("daqp"))
     adm = CFG.admittance
     checked = 0
     for _ in range(200):
-        tin = tunnel_inputs(rng, 5.0, spread=0.3)
+        tin = tunnel_inputs(rng, 5.0, spread=0.1)
         alphas = rng.uniform(-math.pi, math.pi, 2)
         t = KIN.wheel_matrix(alphas)
         u_ref = rng.uniform(-0.2, 0.2, 3)

@@ -17,12 +17,21 @@ from sim.evaluation.oracle import ideal_walker_trial
 from sim.evaluation.runner import run_population_trial
 from sim.subjects import generate_population
 from sim.trials import trial_config
-from walker_qp.config import WalkerConfig
+from walker_qp.config import TunnelConfig, WalkerConfig
 from walker_qp.controller import Controller, make_solver
 from walker_qp.estimation import EncoderFilter, KalmanBank, Odometry
+from walker_qp.fall_prevention import FallPrevention, TunnelState
 from walker_qp.kinematics import Kinematics
 from walker_qp.loop import run_loop
-from walker_qp.tunnel import coast_time, shaped_stop_distance, stop_displacement, stop_profile
+from walker_qp.tunnel import (
+    closed_form_velocity,
+    coast_time,
+    critical_damping,
+    rest_damping,
+    shaped_stop_distance,
+    stop_displacement,
+    stop_profile,
+)
 
 CFG = WalkerConfig()
 FALLS, SESSIONS = generate_population(30, 9001, nofall_min=3)
@@ -168,6 +177,90 @@ def test_the_planned_stop_ends_under_the_torso_and_its_reference_lands_on_the_an
     assert coast_time(np.array([0.05, 0.0]), lead, pl.zeta, pl.wn_rad_s, 0.4) == 0.4
 
 
+def _held_walker_peak_speed(b: float, force, seconds: float = 4.0, dt: float = 0.01) -> float:
+    """Peak true speed [m/s] of a held walker: the discretised tunnel law (eq 7.26,
+    :func:`closed_form_velocity`, integrated from its own output) drives the platform's velocity
+    loop (eq 5.3 with eq 5.6's values, exact ZOH at dt/10), the anchor latched so that the spring
+    balances the push at the start (``K (x - x*) = F(0)``, as at the end of the shaped stop)."""
+    from sim.plant import second_order_zoh
+
+    adm, tun, pl = CFG.admittance, CFG.tunnel, CFG.plant
+    ad, bd = second_order_zoh(pl.zeta, pl.wn_rad_s, dt / 10)
+    state, x, v_law = np.zeros(2), 0.0, 0.0
+    anchor = x - force(0.0) / tun.stiffness_n_m
+    peak = 0.0
+    for k in range(round(seconds / dt)):
+        v_law = float(
+            closed_form_velocity(
+                force(k * dt), v_law, x, anchor, adm.mass_kg, adm.damping_ns_m, b, tun.stiffness_n_m, dt
+            )
+        )
+        for _ in range(10):
+            state = ad @ state + bd * v_law
+            x += float(state[0]) * dt / 10
+            peak = max(peak, abs(float(state[0])))
+    return peak
+
+
+def test_hold_damping_keeps_every_push_the_wheels_can_hold_below_the_rest_speed():
+    """b = (1 + M_p) F_max / v_rest - b0 (eqs 5.5-5.6, 7.26; section 7.2.1.1): 4158 N s/m.  The held
+    walker, platform included, under the measured relaxation of a patient's push (20 N -> -4 N in
+    0.7 s, the rebound of tuning trial 101/0001) and under an 80 N push stepped on: below the rest
+    speed.  The critical damping of before (349 N s/m) moved it at 0.039 and 0.22 m/s."""
+    adm, tun, pl, inter = CFG.admittance, CFG.tunnel, CFG.plant, CFG.interaction
+    m_p = math.exp(-pl.zeta * math.pi / math.sqrt(1 - pl.zeta**2))
+    assert m_p == pytest.approx(0.5816, abs=1e-4)  # eq 5.5's 57 % (zeta 0.17)
+    b = rest_damping(CFG.limits.slip_force_max_n, tun.rest_speed_mps, adm.damping_ns_m, pl.zeta)
+    assert b == pytest.approx((1 + m_p) * 80.0 / 0.03 - 60.0, rel=1e-12)
+    assert tun.damping_ns_m == pytest.approx(b, abs=0.5)
+
+    def relax(t: float) -> float:
+        return 20.0 - 24.0 * min(t / 0.7, 1.0)
+
+    def push(t: float) -> float:
+        return 0.0 if t < 0.5 else 80.0
+
+    for force in (relax, push):
+        assert _held_walker_peak_speed(tun.damping_ns_m, force) < tun.rest_speed_mps, force
+    b_crit = critical_damping(adm.mass_kg, adm.damping_ns_m, tun.stiffness_n_m, inter.stiffness_n_m, inter.damping_ns_m)
+    assert _held_walker_peak_speed(b_crit, relax) > 0.035
+    assert _held_walker_peak_speed(b_crit, push) > 0.2
+    # the fourth-order loop (admittance + tunnel + interaction + platform, eq 5.9's structure): stable,
+    # the tunnel's modes real (no oscillation), the platform's pair keeps its own damping (0.16)
+    poly = np.polymul(
+        [adm.mass_kg, adm.damping_ns_m + b + inter.damping_ns_m, 0.0], [1.0, 2 * pl.zeta * pl.wn_rad_s, pl.wn_rad_s**2]
+    )
+    poly[-1] += (tun.stiffness_n_m + inter.stiffness_n_m) * pl.wn_rad_s**2
+    roots = np.roots(poly)
+    assert np.all(roots.real < 0)
+    real = sorted(r.real for r in roots if abs(r.imag) < 1e-9)
+    assert len(real) == 2 and real[-1] == pytest.approx(-0.179, abs=2e-3)  # the slow return, 0.18 1/s
+    osc = [r for r in roots if abs(r.imag) > 1e-9]
+    assert all(-r.real / abs(r) > 0.15 for r in osc)
+
+
+def test_a_held_patient_still_moving_against_the_walker_is_not_released():
+    """At rest, a push below release_force_n (23 N < 25 N) but rising at 10 N/s -- the torso still
+    moving at 0.067 m/s against the held walker by the interaction model (K_i = 150 N/m), a slow
+    lateral fall (tuning trial 101/0020: released at 1.9 s and fell) -- is no calm user: held for
+    5 s.  The same push once steady releases after hold_time_s (plus the force filter's settling)."""
+    dt = 0.01
+    fp = FallPrevention(TunnelConfig(shaped_stop=False))
+    fp.update(dt, True, np.zeros(2), 0.3, 23.0, np.zeros(2), np.array([23.0, 0.0]))
+    fp.update(dt, False, np.zeros(2), 0.0, 23.0, np.zeros(2), np.array([23.0, 0.0]))
+    assert fp.state is TunnelState.HOLDING
+    for k in range(500):
+        # |F| = 23 N turning at 0.45 rad/s: |dF/dt| = 10.4 N/s > K_i v_rest = 4.5 N/s
+        f = np.array([23.0 * math.cos(k * dt * 0.45), 23.0 * math.sin(k * dt * 0.45)])
+        assert fp.update(dt, False, np.zeros(2), 0.0, 23.0, np.zeros(2), f) is TunnelState.HOLDING
+    assert fp.force_rate_n_s == pytest.approx(23.0 * 0.45, rel=0.02)
+    n = 0
+    while fp.state is TunnelState.HOLDING:
+        fp.update(dt, False, np.zeros(2), 0.0, 23.0, np.zeros(2), f)
+        n += 1
+    assert fp.state is TunnelState.RELEASING and 1.0 <= n * dt <= 1.6
+
+
 def _limits_and_rest(r: dict) -> None:
     assert r["peak_support_force_n"] <= r["slip_force_limit_n"] + 1e-9, r
     assert r["max_wheel_speed_mps"] <= r["wheel_speed_limit_mps"] + 1e-12, r
@@ -195,7 +288,8 @@ def test_backward_fall_of_a_brisk_walker_is_caught_when_the_stop_ends_under_the_
     """A brisk (0.85 m/s) backward fall from the validation seed, perfect trigger: the walker trails
     the torso by b0 v / K_i = 0.34 m; stopped where the trigger found it, the harness hanging from
     it pulls the falling torso further back and the patient falls; going on until the stop ends
-    under the torso (``tunnel.stop_under_torso``) catches them, at rest without rebound."""
+    under the torso (``tunnel.stop_under_torso``) catches them, at rest without rebound (the
+    held walker's damping, ``tunnel.rest_damping``)."""
     sc = fall("0025_steady_backward")
     assert ideal_walker_trial(sc).catchable
     r = run_population_trial(sc, "onset", 200.0)
@@ -203,12 +297,27 @@ def test_backward_fall_of_a_brisk_walker_is_caught_when_the_stop_ends_under_the_
     assert r["peak_support_force_n"] <= r["slip_force_limit_n"] + 1e-9, r
     assert r["max_wheel_speed_mps"] <= r["wheel_speed_limit_mps"] + 1e-12, r
     assert r["response_time_s"] is not None and r["response_time_s"] <= 1.0, r
-    # not met here (issue 11's "no rebound above the rest speed"): the patient's pull, changing by
-    # ~20 N within a second through K = 600 N/m, moves the held walker at 0.043 m/s
-    assert r["rebound_mps"] is not None and r["rebound_mps"] < 0.05, r
+    # no rebound above the rest speed (tunnel.rest_damping; with the critical damping of before the
+    # patient's pull, changing by ~20 N within a second through K = 600 N/m, moved it at 0.043 m/s)
+    assert r["rebound_mps"] is not None and r["rebound_mps"] <= CFG.tunnel.rest_speed_mps, r
     old = trial_config(sc, {"tunnel": {"stop_under_torso": False}})
     r_old = run_population_trial(sc, "onset", 200.0, base=old)
     assert r_old["patient_fell"], r_old
+
+
+@pytest.mark.parametrize("name", ["0030_start_backward", "0011_stop_forward"])
+def test_falls_the_compliant_hold_lost_are_caught_held_still_at_rest(name):
+    """Two validation falls the support law of before lost with perfect detection (100 Hz): a
+    backward fall at a start (fell 1.9 s after the onset, response 2.07 s, rebound 0.042 m/s) and a
+    brisk (0.94 m/s) forward fall at a stop (still falling at the end, rebound 0.042 m/s).  With the
+    hold's damping (tunnel.rest_damping) and the steady-force release rule both are caught, at rest
+    within 0.8 s and staying there, within 80 N and the wheel limit, no rebound above the rest speed."""
+    sc = fall(name)
+    assert ideal_walker_trial(sc).catchable
+    r = run_population_trial(sc, "onset", 100.0)
+    assert r["patient_caught"], r
+    _limits_and_rest(r)
+    assert r["response_time_s"] <= 0.8, r
 
 
 def _straight_walk_drift(window_s: float, seed: int, rate_hz: float = 100.0) -> float:

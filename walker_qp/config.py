@@ -283,9 +283,13 @@ class TunnelConfig:
 
     stiffness_n_m: float = param(600.0, "N/m", "K > 80 N / 0.15 m = 533 N/m, eq 7.9", lo=0.0, hi=1e6, lo_open=True)
     damping_ns_m: float = param(
-        349.0,
+        4158.0,
         "N*s/m",
-        "critical damping of the held walker, 2 sqrt(M0 (K + K_i)) - b0 - b_i (ch. 5; tunnel.critical_damping; the thesis's safety zone used 900, section 7.2.1.1)",
+        "damping of the hold: no push within the slip bound moves the held walker faster than the rest speed, "
+        "(1 + M_p) limits.slip_force_max_n / rest_speed_mps - b0 = 1.58 x 80 / 0.03 - 60, M_p the platform's "
+        "step overshoot (eqs 5.5-5.6, 7.26; tunnel.rest_damping; issue 11: "
+        "the critical damping 2 sqrt(M0 (K + K_i)) - b0 - b_i = 349 rebounded at 0.03-0.07 m/s; the thesis's "
+        "safety zone used 900, section 7.2.1.1)",
         lo=0.0,
         hi=1e6,
     )

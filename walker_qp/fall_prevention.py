@@ -13,12 +13,14 @@ States (explicit, logged every cycle)::
   and the anchor ``x*, y*`` (eqs 7.28-7.29) is latched where that stop brings the
   walker to rest (the position at the trigger plus ``v0 d/v0``), so the spring
   does not pull the walker back through the stop; then eqs 7.26-7.29 hold the
-  patient, critically damped (:func:`walker_qp.tunnel.critical_damping`).
+  patient, damped so that no push within the slip bound moves the held walker
+  above the rest speed (:func:`walker_qp.tunnel.rest_damping`).
 * ``holding``: tunnel still on; the walker is at rest.  It is left when the
-  walker has stayed at rest and the user's force has stayed below
-  ``release_force_n`` for ``hold_time_s`` -- or, with ``manual_reset``, only by
-  :meth:`FallPrevention.manual_reset`.  An invalid force (NaN: the controller
-  flags and zeroes it) is never calm.
+  walker has stayed at rest and the user has stayed calm -- force below
+  ``release_force_n`` *and* changing slower than ``K_i v_rest`` (a torso still
+  moving against the walker, section 5.2) -- for ``hold_time_s``, or, with
+  ``manual_reset``, only by :meth:`FallPrevention.manual_reset`.  An invalid
+  force (NaN: the controller flags and zeroes it) is never calm.
 * ``releasing``: the slack weight ramps smoothly from 1 to 0 over
   ``release_ramp_s``; a new trigger goes back to ``supporting``.
 
@@ -101,6 +103,9 @@ class FallPrevention:
         self._stop_ending = False
         self.coast_s = 0.0
         self.origin_m = np.zeros(2)
+        self._force_filter: StateVariableFilter | None = None
+        self._force_filter_dt = 0.0
+        self.force_rate_n_s = 0.0
 
     @property
     def tunnel_on(self) -> bool:
@@ -131,6 +136,23 @@ class FallPrevention:
 
     def _profile(self) -> Array | None:
         return stop_profile(self.since_trigger_s, self.v0_mps, self.plant.zeta, self.plant.wn_rad_s, self.coast_s)
+
+    def _track_force_rate(self, dt_s: float, force_world_n: Array | None) -> float | None:
+        """``|dF/dt|`` [N/s] of the user's planar force (critically damped filter of
+        ``speed_filter_bandwidth_rad_s``, the same lag as the speed judged "at rest"); None when the
+        force vector is not given or invalid (the filter restarts at the next valid reading)."""
+        f = None if force_world_n is None else np.asarray(force_world_n[:2], dtype=float)
+        if f is None or not np.all(np.isfinite(f)):
+            if self._force_filter is not None:
+                self._force_filter.reset()
+            self.force_rate_n_s = math.nan
+            return None
+        if self._force_filter is None or self._force_filter_dt != dt_s:
+            self._force_filter = StateVariableFilter(self.cfg.speed_filter_bandwidth_rad_s, dt_s, 2)
+            self._force_filter_dt = dt_s
+        x = self._force_filter.update(f)
+        self.force_rate_n_s = math.hypot(float(x[0, 1]), float(x[1, 1]))
+        return self.force_rate_n_s
 
     def law_velocity(self, command_velocity_mps: Array) -> Array:
         """The velocity the tunnel law (eq 7.26, ``a = (v+ - v)/dt``) starts from this cycle.
@@ -179,6 +201,7 @@ class FallPrevention:
         self.event = ""
         s = self.state
         self.since_trigger_s += dt_s
+        force_rate = self._track_force_rate(dt_s, force_world_n)
         if self.stopping and (self.state is not TunnelState.SUPPORTING or self._profile() is None):
             self.stopping, self._stop_ending = False, True
             f = None if force_world_n is None else np.asarray(force_world_n[:2], dtype=float)
@@ -197,8 +220,11 @@ class FallPrevention:
             self.stopping, self._stop_ending = c.shaped_stop, False
             self.coast_s = 0.0
             f = None if force_world_n is None else np.asarray(force_world_n[:2], dtype=float)
-            if c.shaped_stop and c.stop_under_torso and f is not None and np.all(np.isfinite(f)):
-                # the torso leads the walker by F/K_i (section 5.2): go on until the stop ends under it
+            moving = math.hypot(float(v0[0]), float(v0[1])) >= c.rest_speed_mps
+            if c.shaped_stop and c.stop_under_torso and moving and f is not None and np.all(np.isfinite(f)):
+                # the torso leads the walker by F/K_i (section 5.2): go on until the stop ends under it.
+                # Not a walker at rest: keeping it going (seen: a start at 0.02 m/s, the platform still
+                # rising to 0.035 m/s) is a rebound above the rest speed
                 pl = self.plant
                 self.coast_s = coast_time(v0, f / self.interaction.stiffness_n_m, pl.zeta, pl.wn_rad_s, c.max_coast_s)
             ahead = shaped_stop_distance(self.plant.zeta, self.plant.wn_rad_s) if c.shaped_stop else 0.0
@@ -215,7 +241,12 @@ class FallPrevention:
             self._calm_s = 0.0
             self.event = "at_rest"
         elif s is TunnelState.HOLDING:
-            calm = at_rest and math.isfinite(force_n) and force_n < c.release_force_n
+            # a calm user: a small push that has stopped changing.  By the interaction model (section
+            # 5.2, F = K_i (x_t - x) + b_i (x_t' - x')) a torso moving at v against the held walker
+            # changes the force at K_i v: a patient still falling slowly (seen: a lateral fall at
+            # 0.1 m/s under a 23 N push, released and fell) is not calm
+            steady = force_rate is None or force_rate < self.interaction.stiffness_n_m * c.rest_speed_mps
+            calm = at_rest and math.isfinite(force_n) and force_n < c.release_force_n and steady
             self._calm_s = self._calm_s + dt_s if calm else 0.0
             if not c.manual_reset and self._calm_s >= c.hold_time_s - 1e-9:
                 self.state = TunnelState.RELEASING

@@ -14,6 +14,8 @@ The QP keeps the tunnel law as a soft row (``c v+ - s = rhs``) and bounds
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -110,6 +112,29 @@ def critical_damping(
     check is in ``tests/test_fall_prevention.py``).
     """
     return max(0.0, 2.0 * (mass_kg * (k_n_m + k_interaction_n_m)) ** 0.5 - damping0_ns_m - b_interaction_ns_m)
+
+
+def rest_damping(slip_force_n: float, rest_speed_mps: float, damping0_ns_m: float, zeta: float) -> float:
+    """Tunnel damping ``b`` [N s/m] of the hold: no push the wheels can hold moves the walker faster
+    than the rest speed.
+
+    Held, the walker obeys eq 7.26, ``M0 x'' + (b0 + b) x' = F - K (x - x*)``, and the support
+    force of eqs 7.28-7.29 is kept within the slip bound ``F_max`` (section 7.2.1.1; the QP's hard
+    polygon rows), so the net force on the walker, the user's push less the spring, is at most
+    ``F_max`` while the wheels hold.  Against the admittance alone (the torso may move with the
+    walker, so the interaction damping ``b_i`` of section 5.2 is not counted on) a force step ``F``
+    gives the first-order command ``M0 s + b0 + b``: it rises monotonically to ``F / (b0 + b)`` with
+    the time constant ``M0 / (b0 + b)`` (14 ms), a step to the platform, whose velocity loop (eqs
+    5.5-5.6) overshoots a step by ``M_p = exp(-zeta pi / sqrt(1 - zeta^2))`` = 0.58.  So
+    ``b = (1 + M_p) F_max / v_rest - b0`` = 1.58 x 80 / 0.03 - 60 = 4158 N s/m keeps every held walker
+    below the rest speed (:func:`critical_damping`'s 349 N s/m let a 24 N relaxation of the push
+    within 0.7 s move it at 0.039 m/s, the rebound of issue 11, and an 80 N push at 0.22 m/s).  The
+    spring then returns the walker over the slow mode ``(K + K_i) / (b0 + b + b_i)`` = 0.18 1/s,
+    below the rest speed; the fourth-order loop with the platform (eq 5.6) is checked in
+    ``tests/test_support_law.py``.
+    """
+    overshoot = math.exp(-zeta * math.pi / math.sqrt(1.0 - zeta * zeta))
+    return max(0.0, (1.0 + overshoot) * slip_force_n / rest_speed_mps - damping0_ns_m)
 
 
 def zv_shaper(zeta: float, wn_rad_s: float) -> tuple[float, float, float]:
