@@ -239,6 +239,21 @@ def test_hold_damping_keeps_every_push_the_wheels_can_hold_below_the_rest_speed(
     assert all(-r.real / abs(r) > 0.15 for r in osc)
 
 
+def test_a_walker_below_the_rest_speed_is_not_kept_moving_after_a_trigger():
+    """Validation-like start (tuning trial 102/0039: commanded 0.024 m/s, the torso 5 cm ahead):
+    coasting kept the platform rising to 0.035 m/s after the trigger, a rebound above the rest
+    speed.  Below the rest speed there is no coast; above it the coast of before is unchanged."""
+    f = np.array([7.8, 2.1])  # N: the torso F / K_i = 5 cm ahead
+    for speed, coasts in ((0.024, False), (0.2, True)):
+        fp = FallPrevention(TunnelConfig(), CFG.plant, CFG.interaction)
+        v0 = np.array([speed, 0.0])
+        fp.update(0.01, True, np.zeros(2), speed, float(np.hypot(*f)), v0, f)
+        expected = coast_time(v0, f / CFG.interaction.stiffness_n_m, CFG.plant.zeta, CFG.plant.wn_rad_s, 0.4)
+        assert expected > 0.0
+        assert fp.coast_s == (expected if coasts else 0.0), speed
+        assert fp.coasting is coasts
+
+
 def test_a_held_patient_still_moving_against_the_walker_is_not_released():
     """At rest, a push below release_force_n (23 N < 25 N) but rising at 10 N/s -- the torso still
     moving at 0.067 m/s against the held walker by the interaction model (K_i = 150 N/m), a slow
