@@ -255,7 +255,7 @@ def test_a_walker_below_the_rest_speed_is_not_kept_moving_after_a_trigger():
 
 
 def test_a_held_patient_still_moving_against_the_walker_is_not_released():
-    """At rest, a push below release_force_n (23 N < 25 N) but rising at 10 N/s -- the torso still
+    """At rest, a push below release_force_n (23 N < 25 N) but turning at 10 N/s -- the torso still
     moving at 0.067 m/s against the held walker by the interaction model (K_i = 150 N/m), a slow
     lateral fall (tuning trial 101/0020: released at 1.9 s and fell) -- is no calm user: held for
     5 s.  The same push once steady releases after hold_time_s (plus the force filter's settling)."""
@@ -274,6 +274,20 @@ def test_a_held_patient_still_moving_against_the_walker_is_not_released():
         fp.update(dt, False, np.zeros(2), 0.0, 23.0, np.zeros(2), f)
         n += 1
     assert fp.state is TunnelState.RELEASING and 1.0 <= n * dt <= 1.6
+    # a user relaxing the arms (the push decaying from 60 N with 0.5 s, the patient model's yield) is
+    # calm: released hold_time_s after the push is below release_force_n, the decay notwithstanding
+    fp = FallPrevention(TunnelConfig(shaped_stop=False), CFG.plant, CFG.interaction)
+    push = np.array([50.0, -33.0])  # 60 N
+    fp.update(dt, True, np.zeros(2), 0.3, 60.0, np.zeros(2), push)
+    t_below, k = None, 0
+    while fp.state is not TunnelState.RELEASING and k < 1000:
+        f = push * math.exp(-k * dt / 0.5)
+        fp.update(dt, False, np.zeros(2), 0.0, float(np.hypot(*f)), np.zeros(2), f)
+        if t_below is None and np.hypot(*f) < fp.cfg.release_force_n:
+            t_below = k * dt
+        k += 1
+    assert fp.state is TunnelState.RELEASING and t_below is not None
+    assert k * dt - t_below == pytest.approx(fp.cfg.hold_time_s, abs=0.05)
 
 
 def _limits_and_rest(r: dict) -> None:

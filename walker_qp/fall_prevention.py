@@ -17,8 +17,9 @@ States (explicit, logged every cycle)::
   above the rest speed (:func:`walker_qp.tunnel.rest_damping`).
 * ``holding``: tunnel still on; the walker is at rest.  It is left when the
   walker has stayed at rest and the user has stayed calm -- force below
-  ``release_force_n`` *and* changing slower than ``K_i v_rest`` (a torso still
-  moving against the walker, section 5.2) -- for ``hold_time_s``, or, with
+  ``release_force_n`` *and* not growing or turning faster than ``K_i v_rest`` (a
+  torso still moving against the walker, section 5.2; relaxing is calm) -- for
+  ``hold_time_s``, or, with
   ``manual_reset``, only by :meth:`FallPrevention.manual_reset`.  An invalid
   force (NaN: the controller flags and zeroes it) is never calm.
 * ``releasing``: the slack weight ramps smoothly from 1 to 0 over
@@ -138,9 +139,17 @@ class FallPrevention:
         return stop_profile(self.since_trigger_s, self.v0_mps, self.plant.zeta, self.plant.wn_rad_s, self.coast_s)
 
     def _track_force_rate(self, dt_s: float, force_world_n: Array | None) -> float | None:
-        """``|dF/dt|`` [N/s] of the user's planar force (critically damped filter of
-        ``speed_filter_bandwidth_rad_s``, the same lag as the speed judged "at rest"); None when the
-        force vector is not given or invalid (the filter restarts at the next valid reading)."""
+        """How fast [N/s] the user's planar force grows or turns; None when the force vector is not
+        given or invalid (the filter restarts at the next valid reading).
+
+        ``F`` and ``dF/dt`` through a critically damped filter of ``speed_filter_bandwidth_rad_s``
+        (the lag of the speed judged "at rest"); the part of ``dF/dt`` along ``-F`` is dropped (the
+        push shrinking towards zero: a user relaxing the arms, the torso stepping back to the
+        handle, is calm), what is left is the torso moving away from the handle or across it.  A
+        push below ``K_i v_rest hold_time_s`` (4.5 N: the torso within ``v_rest hold_time_s`` = 3 cm
+        of the relaxed handle, by the interaction model) has no direction above the sensor's noise
+        and the standing patient's sway, and counts as not changing.
+        """
         f = None if force_world_n is None else np.asarray(force_world_n[:2], dtype=float)
         if f is None or not np.all(np.isfinite(f)):
             if self._force_filter is not None:
@@ -151,7 +160,13 @@ class FallPrevention:
             self._force_filter = StateVariableFilter(self.cfg.speed_filter_bandwidth_rad_s, dt_s, 2)
             self._force_filter_dt = dt_s
         x = self._force_filter.update(f)
-        self.force_rate_n_s = math.hypot(float(x[0, 1]), float(x[1, 1]))
+        fx, fy, rx, ry = float(x[0, 0]), float(x[1, 0]), float(x[0, 1]), float(x[1, 1])
+        n = math.hypot(fx, fy)
+        if n < self.interaction.stiffness_n_m * self.cfg.rest_speed_mps * self.cfg.hold_time_s:
+            self.force_rate_n_s = 0.0
+            return 0.0
+        shrink = min(0.0, (rx * fx + ry * fy) / n)  # the radial rate, when the push shrinks
+        self.force_rate_n_s = math.hypot(rx - shrink * fx / n, ry - shrink * fy / n)
         return self.force_rate_n_s
 
     def law_velocity(self, command_velocity_mps: Array) -> Array:
@@ -241,10 +256,10 @@ class FallPrevention:
             self._calm_s = 0.0
             self.event = "at_rest"
         elif s is TunnelState.HOLDING:
-            # a calm user: a small push that has stopped changing.  By the interaction model (section
-            # 5.2, F = K_i (x_t - x) + b_i (x_t' - x')) a torso moving at v against the held walker
-            # changes the force at K_i v: a patient still falling slowly (seen: a lateral fall at
-            # 0.1 m/s under a 23 N push, released and fell) is not calm
+            # a calm user: a small push that is not growing or turning.  By the interaction model
+            # (section 5.2, F = K_i (x_t - x) + b_i (x_t' - x')) a torso moving at v against the held
+            # walker changes the force at K_i v: a patient still falling slowly (seen: a lateral fall
+            # at 0.1 m/s under a 23 N push, released and fell) is not calm; one relaxing the push is
             steady = force_rate is None or force_rate < self.interaction.stiffness_n_m * c.rest_speed_mps
             calm = at_rest and math.isfinite(force_n) and force_n < c.release_force_n and steady
             self._calm_s = self._calm_s + dt_s if calm else 0.0
