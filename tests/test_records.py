@@ -12,6 +12,7 @@ the caller never blocked) complete the set.
 from __future__ import annotations
 
 import errno
+import itertools
 import json
 import os
 import random
@@ -90,7 +91,7 @@ def accounted(cycles: list[dict], rep: ReadReport) -> int:
     the cycles left are in order and every hole is one the MCAP sequence numbers show.
     """
     idx = [c["cycle"] for c in cycles]
-    assert idx[0] == 0 and all(b > a for a, b in zip(idx, idx[1:])), "cycles out of order or repeated"
+    assert idx[0] == 0 and all(b > a for a, b in itertools.pairwise(idx)), "cycles out of order or repeated"
     holes = idx[-1] + 1 - len(idx)
     assert rep.missing >= holes
     return holes
