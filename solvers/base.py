@@ -189,6 +189,9 @@ class Backend(ABC):
     exact: bool = False
     #: True when consecutive solves reuse the previous workspace/solution.
     warm_start: bool = False
+    #: :func:`timed` when the last :meth:`solve` began (NaN before one); what a solve that raised
+    #: has spent of the deadline is ``timed() - solve_started_s`` (the safety filter's second solver)
+    solve_started_s: float = float("nan")
 
     #: Options applied unless the caller gives them (backend-specific).
     defaults: ClassVar[dict[str, Any]] = {}

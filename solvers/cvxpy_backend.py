@@ -43,6 +43,7 @@ class CvxpyBackend(Backend):
 
     def solve(self, problem: Problem) -> Solution:
         t0 = timed()
+        self.solve_started_s = t0
         x = cp.Variable(problem.n)
         l, u, A = problem.l, problem.u, problem.A
         cons = []

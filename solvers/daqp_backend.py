@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, ClassVar
 
 import daqp
@@ -80,7 +81,8 @@ class DAQPBackend(Backend):
         self._bl = np.array(problem.l, dtype=float)
         self._eq = np.empty(m, dtype=bool)
         np.equal(self._bl, self._bu, out=self._eq)
-        self._eq_key = self._eq.tobytes()
+        self._eq_set = self._eq.copy()  # the equality pattern the model's sense was set for
+        self._mv_eq, self._mv_eq_set = memoryview(self._eq), memoryview(self._eq_set)  # type: ignore[arg-type]  # numpy stubs give ndarray __buffer__ for 3.12+ only
         self._sense = np.where(self._eq, SENSE_EQUALITY, SENSE_INEQUALITY).astype(np.int32)
         model = daqp.Model()
         model.settings = dict(self.settings)
@@ -101,9 +103,9 @@ class DAQPBackend(Backend):
         self._bl[:] = problem.l
         eq = self._eq
         np.equal(self._bl, self._bu, out=eq)
-        key = eq.tobytes()
-        if key != self._eq_key or not self.warm_start:  # equality rows changed: new sense, cold active set
-            self._eq_key = key
+        # equality rows changed (a buffer comparison, no bytes object): new sense, cold active set
+        if self._mv_eq != self._mv_eq_set or not self.warm_start:
+            self._eq_set[:] = eq
             self._sense = np.where(eq, SENSE_EQUALITY, SENSE_INEQUALITY).astype(np.int32)
             self._model.update(f=self._f, A=self._A, bupper=self._bu, blower=self._bl, sense=self._sense)
         else:
@@ -111,7 +113,11 @@ class DAQPBackend(Backend):
 
     # -- solve ------------------------------------------------------------------------------
     def solve(self, problem: Problem) -> Solution:
-        t0 = timed()
+        # the thread's CPU clock twice per solve (``timed`` is a system call, ~1-3 us here): its total
+        # is what the deadline reads; the split into update and solve is the wall clock's, within it
+        c0 = timed()
+        self.solve_started_s = c0
+        t0 = time.perf_counter()
         retried = False
         flag = 1
         if self._model is None or self._shape != (problem.m, problem.n):
@@ -121,7 +127,7 @@ class DAQPBackend(Backend):
                 self._update(problem)
             except (ValueError, TypeError, BufferError):  # non-contiguous or odd dtype: start afresh
                 flag = self._setup(problem)
-        t1 = timed()
+        t1 = time.perf_counter()
         x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, _NO_INFO)
         if exitflag < 1 or x is None or not math.isfinite(x @ x):
             # a warm start can cycle or stall: one cold retry from the same data
@@ -130,23 +136,25 @@ class DAQPBackend(Backend):
             flag = self._setup(problem)
             x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, _NO_INFO)
             if exitflag < 1 or x is None or not math.isfinite(x @ x):
-                t2 = timed()
+                total = timed() - c0
+                build = min(t1 - t0, total)
                 self.reset()
                 return not_found(
                     problem.n,
                     EXITFLAGS.get(int(exitflag), f"exitflag {exitflag}"),
                     iterations=int(info.get("iterations", 0)),
-                    build_time=t1 - t0,
-                    solve_time=t2 - t1,
+                    build_time=build,
+                    solve_time=total - build,
                     extras={"exitflag": int(exitflag), "retried": True},
                 )
-        t2 = timed()
+        total = timed() - c0
+        build = min(t1 - t0, total)
         return Solution(
             True,
             x,
             "optimal" if exitflag == 1 else EXITFLAGS.get(int(exitflag), f"exitflag {exitflag}"),
             info["iterations"],
-            t1 - t0,
-            t2 - t1,
+            build,
+            total - build,
             {"lam": info["lam"], "fval": fval, "exitflag": exitflag, "retried": retried},
         )

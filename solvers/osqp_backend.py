@@ -126,6 +126,7 @@ class OSQPBackend(Backend):
 
     def solve(self, problem: Problem) -> Solution:
         t0 = timed()
+        self.solve_started_s = t0
         if self._solver is None or self._shape != (problem.m, problem.n):
             self._setup(problem)
         else:

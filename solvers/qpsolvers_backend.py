@@ -221,6 +221,7 @@ class QpsolversBackend(Backend):
 
     def solve(self, problem: Problem) -> Solution:
         t0 = timed()
+        self.solve_started_s = t0
         qp = self.to_qpsolvers(problem)
         init = self._x_prev if self.warm_start and self._x_prev is not None else None
         t1 = timed()

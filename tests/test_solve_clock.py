@@ -59,3 +59,29 @@ def test_the_deadline_counts_the_solvers_work_not_the_time_it_was_preempted(busy
     else:  # on the wall clock this was "deadline: 3xxx us > 500 us" and the fallback
         assert res.source == "qp" and res.reason == "", res.reason
         assert res.solve_us < CFG.qp.solve_deadline_us
+
+
+class _RaisesAfterDelay(_Delayed):
+    """A DAQP model whose solve is delayed by ``DELAY_S`` (off the CPU or burning it), then raises."""
+
+    def solve(self):
+        super().solve()
+        raise RuntimeError("solver bug")
+
+
+@pytest.mark.parametrize("busy", [False, True])
+def test_a_raising_primary_leaves_the_second_solver_the_cpu_time_it_did_not_use(busy: bool) -> None:
+    """The exception path reads the deadline's clock too: what a raising primary spent is the thread's
+    CPU time since its solve began (``Backend.solve_started_s``), not the wall time since the build."""
+    cfg = merge(WalkerConfig(), {"qp": {"secondary": "osqp", "solve_deadline_us": 2000.0}})
+    backend = solvers.get_backend("daqp")
+    sf = SafetyFilter(cfg, backend)
+    u_ref, u_prev, t, tunnel, _ = random_inputs(np.random.default_rng(3), cfg, "wheel")
+    assert sf.filter(u_ref, u_prev, t, tunnel).source == "qp"
+    backend._model = _RaisesAfterDelay(backend._model, busy)
+    res = sf.filter(u_ref, u_prev, t, tunnel)
+    assert res.reason.startswith("solver exception: RuntimeError"), res.reason
+    if busy:  # 3 ms of the thread's CPU of a 2 ms deadline: nothing left for the second solver
+        assert res.source == "fallback" and res.secondary_reason == "deadline: no time left", res.secondary_reason
+    else:  # preempted 3 ms: on the wall clock that was "no time left" too, the CPU time spent is ~0
+        assert res.source == "secondary" and res.secondary_reason == "", res.secondary_reason

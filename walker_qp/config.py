@@ -261,7 +261,12 @@ class QPConfig:
         choices=("auto", "none", "daqp", "osqp", "quadprog", "clarabel", "cvxpy"),
     )
     solve_deadline_us: float = param(
-        500.0, "us", "a solve slower than this is rejected (fallback); primary and secondary share it", lo=1.0, hi=1e6
+        500.0,
+        "us",
+        "a solve (build + solve) taking more of the control thread's CPU time than this (solvers.base.timed, "
+        "time.thread_time) is rejected (fallback); primary and secondary share it",
+        lo=1.0,
+        hi=1e6,
     )
     osqp_eps_abs: float = param(
         1e-7, "-", "OSQP absolute tolerance (on the scaled QP: docs/qp-and-solvers.md)", lo=0.0, hi=1.0, lo_open=True

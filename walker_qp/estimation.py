@@ -269,7 +269,8 @@ class KalmanBank(_AxisStates):
         self._ahead: Array | None = None
         self._ahead_state: Array | None = None  # the state array it was made from
         self._ahead_fresh = False
-        self._gain_mv = memoryview(np.ascontiguousarray(self.gains).reshape(-1))  # gain k of axis a at (k*axes + a)*3
+        # the gains as one flat float view: gain k of axis a starts at (k * axes + a) * 3
+        self._gain_mv = memoryview(np.ascontiguousarray(self.gains).reshape(-1))  # type: ignore[arg-type]  # numpy stubs give ndarray __buffer__ for 3.12+ only
         self._stride = axes * 3
         self._steady_base = (n - 1) * self._stride
         self._bind()
@@ -327,8 +328,8 @@ class KalmanBank(_AxisStates):
 
     def _bind(self) -> None:
         """Flat float views of :attr:`state` and the prediction (after they are (re)assigned)."""
-        self._state_mv = memoryview(self.state.reshape(-1))
-        self._xp_mv = memoryview(self._xp.reshape(-1))
+        self._state_mv = memoryview(self.state.reshape(-1))  # type: ignore[arg-type]  # numpy stubs give ndarray __buffer__ for 3.12+ only
+        self._xp_mv = memoryview(self._xp.reshape(-1))  # type: ignore[arg-type]  # numpy stubs give ndarray __buffer__ for 3.12+ only
 
 
 class SharedPrediction:

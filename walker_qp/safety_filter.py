@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 
 import solvers
 from solvers import Backend, Problem
-from solvers.base import INF, halfspace_violation, silenced_c_stdout
+from solvers.base import INF, halfspace_violation, silenced_c_stdout, timed
 from walker_qp.config import WalkerConfig
 from walker_qp.errors import ConfigError, SolverNotAvailableError
 from walker_qp.log import logger
@@ -585,8 +585,17 @@ class SafetyFilter:
         """Rate-limited move from ``u_prev`` towards ``candidate`` (deceleration bound)."""
         return rate_limited_step(u_prev, candidate, self.decel_step, self.cfg.geometry.asoc_distance_l_m)
 
+    @staticmethod
+    def _spent_by_raise(backend: Backend) -> float:
+        """What a solve that raised spent of the deadline [s]: :func:`solvers.base.timed` (the thread's
+        CPU time, the clock of :attr:`Solution.total_time`) since the backend's ``solve_started_s``;
+        0 when it raised before its clock started."""
+        started = getattr(backend, "solve_started_s", math.nan)
+        return timed() - started if math.isfinite(started) else 0.0
+
     def _judge(self, backend: Backend, problem: Problem, budget_s: float, res: FilterResult) -> tuple[Any, str]:
         """Solve with ``backend`` and check the answer: ``(solution or None, rejection reason or '')``."""
+        backend.solve_started_s = math.nan  # set by the backend's solve (a stale start would count twice)
         try:
             sol = backend.solve(problem)
         except Exception as e:  # a backend bug must not escape the control loop
@@ -630,7 +639,8 @@ class SafetyFilter:
             if self.secondary is not None:
                 # what is left of the deadline, on the clock the deadline check itself reads (the
                 # primary's reported solve time), so a replay that reproduces it decides the same
-                spent = sol.total_time if sol is not None else time.perf_counter() - t1
+                # (a solve that raised: the thread's CPU time since it began, the deadline's clock)
+                spent = sol.total_time if sol is not None else self._spent_by_raise(self.backend)
                 left = self.deadline_s - spent
                 if left > 0.0:
                     sol, why = self._judge(self.secondary, problem, left, res)
