@@ -16,7 +16,6 @@ allocation per cycle.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
@@ -263,17 +262,15 @@ class KalmanBank(_AxisStates):
         # scratch, all preallocated: a broadcast or a reduction along an axis would make numpy
         # allocate iterator buffers every call, so both are written as (axes x axes) products
         self._xp = np.zeros((axes, 3))
+        self._tmp = np.zeros((axes, 3))
         self._hx = np.zeros((axes, axes))  # xp @ H': its diagonal is H_a x_a per axis
         self._hx_diag = self._hx.reshape(-1)[:: axes + 1]
+        self._innov = np.zeros((axes, axes))  # diag(z - H x): times K gives K_a y_a per row, exactly
+        self._innov_diag = self._innov.reshape(-1)[:: axes + 1]
         #: the prediction made ahead for this cycle by a :class:`SharedPrediction` (None: make it here)
         self._ahead: Array | None = None
         self._ahead_state: Array | None = None  # the state array it was made from
         self._ahead_fresh = False
-        # the gains as one flat float view: gain k of axis a starts at (k * axes + a) * 3
-        self._gain_mv = memoryview(np.ascontiguousarray(self.gains).reshape(-1))  # type: ignore[arg-type]  # numpy stubs give ndarray __buffer__ for 3.12+ only
-        self._stride = axes * 3
-        self._steady_base = (n - 1) * self._stride
-        self._bind()
         self.reset(pose0)
 
     def reset(self, pose0: Array | None = None) -> None:
@@ -294,9 +291,9 @@ class KalmanBank(_AxisStates):
         self.state[...] = self._xp
         return self.state
 
-    def update(self, z: Array | Sequence[float]) -> Array:
+    def update(self, z: Array) -> Array:
         """Predict and correct every axis with one reading each; returns :attr:`state`."""
-        xp = self._xp
+        xp, tmp = self._xp, self._tmp
         hx = self._ahead
         if self._ahead_fresh and hx is not None and self.state is self._ahead_state:
             # F x and H F x made ahead, from this very state (SharedPrediction)
@@ -305,31 +302,16 @@ class KalmanBank(_AxisStates):
             np.dot(self.state, self.ft, out=xp)  # x <- F x, per row (eq 6.4)
             np.dot(xp, self._ht, out=self._hx)
             hx = self._hx_diag
-        # the correction in floats (issue #13): y = z - H x, x <- x + K y per axis, each entry one
-        # product and one sum, rounded as numpy's (the matrix form's off-diagonal zeros add exactly 0):
-        # the same bits as the matrix form with a handful of numpy calls fewer
+        np.subtract(z, hx, out=self._innov_diag)  # innovation y = z - H x (eq 6.8)
         k = self.k
         if k < self.schedule_steps:
-            b = k * self._stride
+            gain = self.gains[k]
             self.k = k + 1
         else:
-            b = self._steady_base
-        g, st, xv = self._gain_mv, self._state_mv, self._xp_mv
-        zs = z.tolist() if isinstance(z, np.ndarray) else z
-        o = 0
-        for zi, hi in zip(zs, hx.tolist(), strict=True):
-            y = zi - hi
-            st[o] = xv[o] + y * g[b]
-            st[o + 1] = xv[o + 1] + y * g[b + 1]
-            st[o + 2] = xv[o + 2] + y * g[b + 2]
-            o += 3
-            b += 3
+            gain = self.steady_gain
+        np.dot(self._innov, gain, out=tmp)  # row a: y_a K_a (the off-diagonal zeros add exactly 0)
+        np.add(xp, tmp, out=self.state)  # x <- x + K y
         return self.state
-
-    def _bind(self) -> None:
-        """Flat float views of :attr:`state` and the prediction (after they are (re)assigned)."""
-        self._state_mv = memoryview(self.state.reshape(-1))  # type: ignore[arg-type]  # numpy stubs give ndarray __buffer__ for 3.12+ only
-        self._xp_mv = memoryview(self._xp.reshape(-1))  # type: ignore[arg-type]  # numpy stubs give ndarray __buffer__ for 3.12+ only
 
 
 class SharedPrediction:
@@ -370,7 +352,6 @@ class SharedPrediction:
             self.state[rows] = b.state
             b.state, b._xp, b._ahead = self.state[rows], self._xp[rows], hx_diag[rows]
             b._ahead_state = b.state
-            b._bind()
             o += b.axes
 
     def predict(self) -> None:
@@ -416,7 +397,7 @@ class EncoderFilter:
         if not self.started:  # the first reading, or the first after an outage: start from it
             self.bank.reset(np.array([w0, w1, w2, w3]))
             self.started = True
-        st = self.bank.update((w0, w1, w2, w3))
+        st = self.bank.update(np.array([w0, w1, w2, w3]))
         self.positions_m = st[:, 0].tolist()
         return self.positions_m
 
