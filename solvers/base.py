@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 import os
 import sys
 import time
@@ -133,7 +134,10 @@ def halfspace_violation(g: Array, h: Array, x: Array) -> float:
         return 0.0
     if not np.all(np.isfinite(x)):
         return float("inf")
-    return float(np.max((g @ x[: g.shape[1]] - h) / np.maximum(1.0, np.abs(h))))
+    with np.errstate(over="ignore", invalid="ignore"):  # a huge finite x: overflow is a violation, not a warning
+        v = float(np.max((g @ x[: g.shape[1]] - h) / np.maximum(1.0, np.abs(h))))
+    # inf - inf inside G x (a finite x near the float limit) is NaN, which no comparison rejects: a violation
+    return v if not math.isnan(v) else float("inf")
 
 
 @dataclass

@@ -58,3 +58,13 @@ def test_hard_rows_refuse_a_problem_whose_arrays_were_replaced() -> None:
     b.problem.u = b.problem.u.copy()
     with pytest.raises(ValueError, match="arrays of the builder's problem"):
         b.hard.update(b.problem)
+
+
+def test_a_finite_command_near_the_float_limit_is_a_violation_not_a_nan() -> None:
+    """inf - inf inside G x is NaN, which no ``viol > tol`` rejects: it must count as a violation."""
+    from solvers.base import halfspace_violation
+
+    g, h = np.array([[2.0, -2.0, 0.0]]), np.array([1.0])
+    x = np.array([1e308, 1e308, 0.0])  # finite, and 2e308 overflows in both terms
+    assert halfspace_violation(g, h, x) == float("inf")
+    assert halfspace_violation(g, h, np.array([0.1, 0.0, 0.0])) < 0.0

@@ -610,7 +610,7 @@ class SafetyFilter:
             return sol, f"deadline: {sol.total_time * 1e6:.0f} us > {budget_s * 1e6:.0f} us"
         viol = self.builder.hard.violation(sol.x)  # = solvers.base.halfspace_violation on the hard rows
         res.hard_violation = max(viol, 0.0)
-        if viol > self.tol:
+        if not viol <= self.tol:  # NaN included
             return sol, f"hard row violated: {viol:.2e} > {self.tol:.0e}"
         return sol, ""
 
