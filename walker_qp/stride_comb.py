@@ -23,9 +23,8 @@ a comb filter that is zero for any stride-periodic gait and equals the fall's
 own velocity change from its first sample on.  ``T`` is the lag at which the
 gait best predicts itself: the minimum of the average squared difference of
 the lateral velocity with itself (AMDF) over the last ``comb_period_window_s``,
-re-estimated every 0.1 s.  The trigger fires when the residual's magnitude in the
-plane (each axis scaled by its threshold or innovation floor, the hypotenuse over 1)
-holds for ``comb_persist_s``: a fall's direction is any, not one of the heading axes.  The thresholds [m/s] are velocity changes: fitted as a
+re-estimated every 0.1 s.  A direction fires when ``|r|`` exceeds its threshold
+for ``comb_persist_s``.  The thresholds [m/s] are velocity changes: fitted as a
 margin over the largest the tuning population's no-fall walking reached
 (``python -m sim.tune_trigger --trigger stride_comb``), never on validation.
 
