@@ -240,46 +240,27 @@ def comb_replay(rec: dict[str, Any], cfg: TriggerConfig | None = None) -> dict[s
     }
 
 
-def comb_events(
-    rep: dict[str, np.ndarray], th: dict[str, float], persist: int, until_s: float
-) -> list[tuple[float, str]]:
-    """Detection times and directions before ``until_s``, by the trigger's own rule
-    (:meth:`StrideCombTrigger._grid_sample`): the vector test -- the hypotenuse of each axis's
-    ``|r| / max(threshold, floor)`` -- over 1 for ``persist`` grid samples; events closer than
-    :data:`EVENT_GAP_S` merged.  ``th``: threshold [m/s] per direction name."""
-    r, fl = rep["r"], rep["floor"]
-    thr_f = np.where(r[:, 0] >= 0.0, th["forward"], th["backward"])
-    thr_l = np.where(r[:, 1] >= 0.0, th["left"], th["right"])
-    ef = np.abs(r[:, 0]) / np.maximum(thr_f, fl[:, 0])
-    el = np.abs(r[:, 1]) / np.maximum(thr_l, fl[:, 1])
-    over = (np.hypot(ef, el) > 1.0) & rep["live"]
-    run, out = 0, []  # type: tuple[int, list[tuple[float, str]]]
-    for k, (t, o) in enumerate(zip(rep["t"], over, strict=True)):
+def comb_events(rep: dict[str, np.ndarray], name: str, threshold: float, persist: int, until_s: float) -> list[float]:
+    """Detection times of one direction before ``until_s`` (the trigger's own rule: over the threshold
+    and the innovation floor for ``persist`` grid samples), events closer than :data:`EVENT_GAP_S` merged."""
+    i, sign = {"forward": (0, 1.0), "backward": (0, -1.0), "left": (1, 1.0), "right": (1, -1.0)}[name]
+    over = (sign * rep["r"][:, i] > np.maximum(threshold, rep["floor"][:, i])) & rep["live"]
+    run, out = 0, []  # type: tuple[int, list[float]]
+    for t, o in zip(rep["t"], over, strict=True):
         if t >= until_s:
             break
         run = run + 1 if o else 0
-        if run == persist and (not out or t - out[-1][0] > EVENT_GAP_S):
-            if ef[k] >= el[k]:
-                name = "forward" if r[k, 0] >= 0.0 else "backward"
-            else:
-                name = "left" if r[k, 1] >= 0.0 else "right"
-            out.append((float(t), name))
+        if run == persist and (not out or t - out[-1] > EVENT_GAP_S):
+            out.append(float(t))
     return out
-
-
-def _per_direction(th: dict[str, float]) -> dict[str, float]:
-    """The thresholds by config key -> by direction name."""
-    return {nm: th[key] for nm, key in COMB_KEYS.items()}
 
 
 def fit_comb(
     recs: list[dict[str, Any]], reps: list[dict[str, np.ndarray]], per_hour: float, persist: int
 ) -> dict[str, float]:
-    """Each threshold: the smallest velocity change (0.005 m/s steps) whose own false triggers (events
-    fired along its directions, the other thresholds at their configured values) over the tuning no-fall
-    walking stay within ``per_hour / 3`` per hour (three thresholds share it)."""
+    """Each threshold: the smallest velocity change (0.005 m/s steps) whose own false triggers over
+    the tuning no-fall walking stay within ``per_hour / 3`` per hour (three thresholds share it)."""
     hours = sum(float(r["walking"][: _onset_index(r)].sum()) * r["dt_s"] for r in recs) / 3600.0
-    base = TriggerConfig()
     out: dict[str, float] = {}
     for key, names in (
         ("comb_lateral_mps", ("left", "right")),
@@ -288,14 +269,10 @@ def fit_comb(
     ):
         th = 0.05
         while th < 2.0:
-            cur = _per_direction({k: float(getattr(base, k)) for k in set(COMB_KEYS.values())} | {key: th})
             n = sum(
-                sum(
-                    1
-                    for _, nm in comb_events(rep, cur, persist, r["fall"][0] if r["fall"] else math.inf)
-                    if nm in names
-                )
+                len(comb_events(rep, nm, th, persist, r["fall"][0] if r["fall"] else math.inf))
                 for r, rep in zip(recs, reps, strict=True)
+                for nm in names
             )
             if n <= per_hour / 3.0 * hours:
                 break
@@ -318,7 +295,7 @@ def comb_figures(
     false, lat, missed = 0, [], []
     for r, rep in zip(recs, reps, strict=True):
         onset = r["fall"][0] if r["fall"] else math.inf
-        ev = [t for t, _ in comb_events(rep, _per_direction(th), persist, math.inf)]
+        ev = sorted(t for nm in COMB_KEYS for t in comb_events(rep, nm, th[COMB_KEYS[nm]], persist, math.inf))
         false += sum(1 for k, t in enumerate(ev) if t < onset and (k == 0 or t - ev[k - 1] > EVENT_GAP_S))
         if r["fall"]:
             hit = [t for t in ev if t >= onset and (not r["fell_at"] or t < r["fell_at"])]

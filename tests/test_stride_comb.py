@@ -5,8 +5,8 @@ Closed-loop tests (issue 11) and what the thesis SGC (``trigger.kind = "sgc"``) 
 trials at 100 Hz when they were written:
 
 * onset-phase sweep on the shipped five subjects, three phases of a stride each: the SGC detects
-  9 of 15 and false-triggers before the onset in 6 (S3, S5); the stride comb detects all 15 with
-  no early trigger (its per-axis test before the vector test: 12; two of the 15 only after 1.3 s);
+  9 of 15 and false-triggers before the onset in 6 (S3, S5); the stride comb detects 12 of 15 with
+  no early trigger -- "every onset detected" is not met by either (strict xfail below);
 * a side-step series with 1 s pauses and a strongly one-sided gait: the SGC fires 2 and 1 times,
   the stride comb 2 and 1 times -- not met by either (strict xfail below);
 * the same decision at 100 and 1000 Hz on a set of trials: met on the shipped falls used here;
@@ -43,10 +43,8 @@ def synthetic_gait(
     speed_mps: float = 0.6,
     step_at_s: float | None = None,
     step_mps: float = 0.0,
-    step_fwd_mps: float = 0.0,
 ) -> list[TriggerInputs]:
-    """Walking straight along x with a skewed, one-sided sway; optionally a velocity step (lateral,
-    forward) at ``step_at_s``."""
+    """Walking straight along x with a skewed, one-sided sway, and optionally a lateral velocity step."""
     dt = 1.0 / rate_hz
     out = []
     z2 = np.zeros(2)
@@ -57,20 +55,9 @@ def synthetic_gait(
         y = ramp * amp_m * sway_shape((t / stride_s) % 1.0, skew, asym)
         if step_at_s is not None and t > step_at_s:
             y += step_mps * (t - step_at_s)
-            x += step_fwd_mps * (t - step_at_s)
         out.append(
-            TriggerInputs(
-                t,
-                dt,
-                z2,
-                z2,
-                z2,
-                0.0,
-                0.0,
-                torso_reading_m=np.array([x, y]),
-                walker_heading_rad=0.0,
-                walker_position_m=np.array([x - 0.2, 0.0]),
-            )
+            TriggerInputs(t, dt, z2, z2, z2, 0.0, 0.0, torso_reading_m=np.array([x, y]),
+                          walker_heading_rad=0.0, walker_position_m=np.array([x - 0.2, 0.0]))
         )
     return out
 
@@ -126,23 +113,6 @@ def test_steady_skewed_gait_stays_quiet_and_a_velocity_step_fires_at_once():
     assert fired and fired[0][1] == "left" and 9.0 < fired[0][0] <= 9.2
 
 
-def test_a_diagonal_velocity_change_fires_on_the_vector_of_both_axes():
-    """A fall's direction is any in the plane: a velocity step of 0.15 m/s forward and 0.15 m/s left at
-    once (0.21 m/s; through the 20 rad/s filter the residual peaks at 0.138 and 0.118 m/s, each under the
-    0.15 m/s threshold) fires "forward" within 0.2 s -- the per-axis test it replaced never fired here;
-    0.10 m/s on each axis (0.14 m/s) does not fire."""
-    res, fired = run(
-        StrideCombTrigger(CFG, 0.005), synthetic_gait(200.0, 12.0, step_at_s=9.0, step_mps=0.15, step_fwd_mps=0.15)
-    )
-    onset = (res[:, 0] > 9.0) & (res[:, 0] <= 9.2)
-    assert np.abs(res[onset, 1:3]).max() < CFG.comb_lateral_mps  # no single axis reaches the threshold
-    assert fired and 9.0 < fired[0][0] <= 9.2 and fired[0][1] == "forward"
-    _, fired = run(
-        StrideCombTrigger(CFG, 0.005), synthetic_gait(200.0, 12.0, step_at_s=9.0, step_mps=0.10, step_fwd_mps=0.10)
-    )
-    assert fired == []
-
-
 def test_the_detector_runs_on_its_own_grid_at_every_rate():
     """100, 200, 500 and 1000 Hz: the same grid samples and residuals to 0.01 m/s, the same decision
     at the same grid time (the detector averages each 10 ms interval, then filters on that grid)."""
@@ -187,14 +157,8 @@ def _phase_sweep() -> list[Scenario]:
         for k in range(3):
             onset = round(base.fall.onset_s + k * base.subject.stride_time_s / 3, 3)
             out.append(
-                Scenario(
-                    f"S{i}_phase{k}",
-                    base.subject,
-                    base.segments,
-                    Fall(onset, base.fall.direction),
-                    base.seed,
-                    round(onset + 2.0, 3),
-                )  # detection is decided within 2 s of the onset
+                Scenario(f"S{i}_phase{k}", base.subject, base.segments, Fall(onset, base.fall.direction), base.seed,
+                         round(onset + 2.0, 3))  # detection is decided within 2 s of the onset
             )
     return out
 
@@ -213,22 +177,18 @@ def sweep_rows() -> list[dict]:
 
 
 def test_onset_phase_sweep_detections_are_prompt_and_no_trigger_comes_early(sweep_rows):
-    """What the stride comb does on the sweep, asserted: no trigger before any onset, all 15 onsets
-    detected, 9 of them within 0.15 s and 13 within 0.25 s (the per-axis test before the vector test:
-    12 detected, missing S2 phase 2 and S4 phases 0-1, whose velocity change was split between the
-    backward and the lateral axis; the thesis SGC on the same 15 at 100 Hz: 9 detected, six trials
-    false-triggered before the onset).  S1 phase 1 and S5 phase 1 are detected only 1.27 and 1.37 s
-    after the onset (before the patient fell, so detected by the evaluator's rule, but not caught)."""
+    """What the stride comb does on the sweep, asserted: no trigger before any onset, and at least
+    12 of the 15 onsets detected, 8 of them within 0.15 s (the thesis SGC on the same 15 at 100 Hz:
+    9 detected, six trials false-triggered before the onset)."""
     assert all(r["false_triggers"] == 0 for r in sweep_rows)
     detected = [r for r in sweep_rows if _detected(r)]
-    assert len(detected) == 15, [r["scenario"] for r in sweep_rows if not _detected(r)]
-    assert sum(r["detection_latency_s"] <= 0.15 for r in detected) >= 9
-    assert sum(r["detection_latency_s"] <= 0.25 for r in detected) >= 13
+    assert len(detected) >= 12, [r["scenario"] for r in sweep_rows if not _detected(r)]
+    assert sum(r["detection_latency_s"] <= 0.15 for r in detected) >= 8
 
 
+@pytest.mark.xfail(strict=True, reason="issue 11 target not met: stride_comb misses S2 phase 2, S4 phases 0-1 (12/15)")
 def test_onset_phase_sweep_every_onset_detected(sweep_rows):
-    """Issue 11: every onset of the shipped subjects detected (SGC: 9/15; stride comb: 15/15, the
-    per-axis test it replaced 12/15)."""
+    """Issue 11: every onset of the shipped subjects detected (SGC: 9/15; stride comb: 12/15)."""
     missed = [r["scenario"] for r in sweep_rows if not _detected(r)]
     assert missed == []
 
@@ -244,19 +204,13 @@ def _side_step_series() -> Scenario:
 
 def _one_sided() -> Scenario:
     sub = replace(shipped("fall_S1").subject, sway_asymmetry=0.5, sway_skew=0.3, sway_amplitude_m=0.05)
-    segs = (
-        Segment("straight", 12.0, sub.speed_mps),
-        Segment("turn", 5.0, 0.8 * sub.speed_mps, 0.4),
-        Segment("straight", 6.0, sub.speed_mps),
-    )
+    segs = (Segment("straight", 12.0, sub.speed_mps), Segment("turn", 5.0, 0.8 * sub.speed_mps, 0.4),
+            Segment("straight", 6.0, sub.speed_mps))
     return Scenario("one_sided", sub, segs, None, 8, 24.0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 11 target not met: stride_comb fires twice on the side-step series "
-    "and once on the one-sided gait (the SGC: twice and once)",
-)
+@pytest.mark.xfail(strict=True, reason="issue 11 target not met: stride_comb fires twice on the side-step series "
+                   "and once on the one-sided gait (the SGC: twice and once)")
 def test_side_step_series_and_one_sided_gait_do_not_trigger():
     """Issue 11: a side-step series with 1 s pauses and a strongly one-sided gait (asymmetry 0.5,
     skew 0.3, 5 cm sway, a turn): no trigger."""

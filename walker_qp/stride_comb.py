@@ -158,7 +158,6 @@ class StrideCombTrigger:
     period_s = _Slot("_floats", 0, float)
     var_weight = _Slot("_floats", 1, float)
     score = _Slot("_floats", 2, float)
-    persisted = _Slot("_ints", 3, int)  # grid samples the vector test has held
 
     def __init__(self, cfg: TriggerConfig, dt_s: float | None = None) -> None:
         self.cfg = cfg
@@ -189,7 +188,7 @@ class StrideCombTrigger:
 
     def reset(self) -> None:
         """Forget every filter state and the history (the period restarts from its prior)."""
-        self._ints = np.zeros(4, dtype=np.int64)
+        self._ints = np.zeros(3, dtype=np.int64)
         self._floats = np.zeros(3)
         self.bin = -1
         self.acc = [0.0, 0.0, 0.0]  # sum of (x, y, heading) over the current grid interval (floats)
@@ -208,6 +207,7 @@ class StrideCombTrigger:
         self.judged = 0
         self.var_weight = 0.0
         self.res_var = np.zeros(2)  # EMA of the residual's square, gap old: the gait's own prediction error
+        self.over = {d: 0 for d, _, _ in DIRECTIONS}
         self.fired_axis = ""
         self.score = 0.0
         self.heading_ref: float | None = None
@@ -273,24 +273,16 @@ class StrideCombTrigger:
         floor = self.floor
         np.sqrt(self.res_var / max(self.var_weight, 1e-12), out=floor)
         floor *= self.cfg.comb_innovation_sigmas
-        # the vector test: a fall's velocity change has any direction in the plane, not one of the heading
-        # axes (a diagonal 0.15 m/s shows 0.106 m/s on each), so its magnitude is judged, each axis scaled
-        # by its own max(threshold, floor): the hypotenuse over 1 for comb_persist_s
-        (rf, rl), (ff, fl) = self.residual.tolist(), floor.tolist()
-        ef, dir_f = self._share(rf, ff, "forward", "backward")
-        el, dir_l = self._share(rl, fl, "left", "right")
-        best = math.hypot(ef, el)
-        self.persisted = self.persisted + 1 if best > 1.0 else 0
-        fired = self.persisted >= self.persist
-        if fired:
-            self.fired_axis = dir_f if ef >= el else dir_l
+        fired, best = False, 0.0
+        for name, i, sign in DIRECTIONS:
+            r = sign * float(self.residual[i]) / max(self.thresholds[name], float(floor[i]))
+            best = max(best, r)
+            self.over[name] = self.over[name] + 1 if r > 1.0 else 0
+            if self.over[name] >= self.persist and not fired:
+                fired = True
+                self.fired_axis = name
         self.score = best
         return fired
-
-    def _share(self, r: float, floor: float, pos: str, neg: str) -> tuple[float, str]:
-        """One axis's share of the vector test, ``|r| / max(threshold, floor)``, and its direction."""
-        name = pos if r >= 0.0 else neg
-        return abs(r) / max(self.thresholds[name], floor), name
 
     def update(self, inp: TriggerInputs) -> bool:
         """One control cycle; True when a fall is detected.
