@@ -213,10 +213,11 @@ def human_summary(s: dict[str, Any]) -> str:
         f"at {s['control_rate_hz']:.0f} Hz in {s['wall_time_s']:.1f} s wall",
         f"  QP ({s['solver']}): solve p50 {s['qp_solve_us_p50']:.1f} us, p99 {s['qp_solve_us_p99']:.1f} us; "
         f"controller step p50 {s['step_us_p50']:.0f} us, p99 {s['step_us_p99']:.0f} us; "
-        f"deadline misses {s['deadline_misses']}",
+        f"steps longer than the period {s['deadline_misses']}",  # JSON key deadline_misses (not a QP rejection)
         f"  wheel speed: max {s['max_wheel_speed_mps']:.3f} m/s of limit {s['wheel_speed_limit_mps']:.3f} m/s; "
         f"support force peak {s['peak_support_force_n']:.1f} N of {s['slip_force_limit_n']:.0f} N",
-        f"  fallbacks {s['fallbacks']} {s['fallback_reasons'] or ''}; faults {s['faults'] or 'none'}",
+        f"  fallbacks {s['fallbacks']}{' ' + str(s['fallback_reasons']) if s['fallback_reasons'] else ''}; "
+        f"faults {s['faults'] or 'none'}",
         f"  fall: onset {f(s['fall_onset_s'], ' s', 2)}, trigger '{s['trigger']}' at {f(s['triggered_at_s'], ' s', 2)} "
         f"(latency {f(s['detection_latency_s'], ' s', 3)}), false triggers {s['false_triggers']}",
         f"  support: response time {f(s['response_time_s'], ' s', 2)} (thesis 0.8 s), critical distance "
