@@ -127,6 +127,27 @@ def test_a_bad_solver_answer_never_leaves_the_filter(x, u_ref, a1, a2):
         assert res.source == "fallback"
 
 
+@settings(max_examples=500, deadline=None)
+@given(vec(3, st.floats(-1, 1)), st.floats(0.0, 1.0), vec(3, st.floats(-3, 3)), angle, angle, tunnels)
+def test_the_fallback_keeps_the_deceleration_bound_and_the_hard_rows(direction, depth, u_ref, a1, a2, tunnel):
+    """A rejected solve's fallback from a last command inside this cycle's hard rows changes the
+    twist by at most the deceleration step *and* stays inside every hard row (SAFETY.md H9).  The
+    rate-limited step used to be scaled towards 0 afterwards, which could add to the step: from a
+    command on the wheel box's edge towards a target across it, up to ~1.4 steps."""
+    from walker_qp.stop import within_decel
+
+    sf = SafetyFilter(CFG, GarbageBackend(np.full(5, np.nan)), secondary=None)
+    t = KIN.wheel_matrix(np.array([a1, a2]))
+    tunnel = _reachable(tunnel, sf)
+    g, h = sf.builder.build(u_ref, np.zeros(3), t, tunnel).hard_halfspaces(3)  # this cycle's hard rows
+    u_prev = scale_into(direction * 1e3, g, h)[0] * depth  # on their edge (depth 1) or inside
+    res = sf.filter(u_ref, u_prev, t, tunnel)
+    assert res.source == "fallback"
+    _assert_safe(res.command, t, sf, tunnel)
+    assert within_decel(res.command, u_prev, sf.decel_step, CFG.geometry.asoc_distance_l_m), (
+        res.command - u_prev)
+
+
 #: the tunnel on, pushes and walker speeds that drive the support force onto the polygon
 tunnels_on = st.builds(
     TunnelInputs,

@@ -157,6 +157,40 @@ def scale_into(u: Array, g: Array, h: Array, margin: float = GUARD_MARGIN) -> tu
     return out, lam
 
 
+def step_into(u_from: Array, u_to: Array, g: Array, h: Array, margin: float = GUARD_MARGIN) -> tuple[Array, float]:
+    """The farthest point of the segment from ``u_from`` to ``u_to`` inside the hard rows (a ratio test).
+
+    ``u_from + mu (u_to - u_from)`` with the largest ``mu`` in [0, 1] such that
+    ``g_r u <= (1 - margin) h_r`` for every row.  The QP fallback's step: ``u_from`` is last
+    cycle's command and ``u_to`` the rate-limited step from it, so every point of the segment is
+    within the deceleration bound, and the result keeps both bounds -- where :func:`scale_into`
+    (towards 0) could add to the step (the safe stop's finding, :mod:`walker_qp.stop`).  When
+    ``u_from`` is itself outside the rows (the caster angles or the slip polygon moved under it) no
+    point of the segment need be inside: the hard rows win, ``scale_into(u_to)``, ``mu = nan``.
+
+    Returns
+    -------
+    (u_safe, mu)
+    """
+    if not (np.all(np.isfinite(u_from)) and np.all(np.isfinite(u_to))):
+        return scale_into(u_to, g, h, margin)[0], math.nan
+    hm = h * (1.0 - margin)
+    gf = g @ u_from
+    if np.any(gf > hm):
+        return scale_into(u_to, g, h, margin)[0], math.nan
+    d = u_to - u_from
+    gd = g @ d
+    over = gd > hm - gf
+    if not np.any(over):
+        return u_to, 1.0
+    mu = max(0.0, min(1.0, float(np.min((hm - gf)[over] / gd[over]))))
+    out = u_from + mu * d
+    while mu > 0.0 and np.any(g @ out > hm):  # rounding: shrink until exact (mu = 0 is u_from, inside)
+        mu = mu * (1.0 - 1e-9) if mu > 1e-300 else 0.0
+        out = u_from + mu * d
+    return out, mu
+
+
 def enforce_hard_limits(
     u: Array, t: Array, w_max: float, problem: Problem | None = None, halfspaces: tuple[Array, Array] | None = None
 ) -> tuple[Array, float]:
@@ -287,6 +321,10 @@ class HardRows:
             return max(rows)
         # a non-finite x makes every row NaN or inf (its zero coefficients too): the general function
         return halfspace_violation(self._g, self._h, x)
+
+    def step_within(self, u_from: Array, u_to: Array) -> Array:
+        """:func:`step_into` on this cycle's rows (the QP fallback's step, within both bounds)."""
+        return step_into(u_from, u_to, self._g3, self._h, self.margin)[0]
 
     def enforce(self, u: Array) -> tuple[Array, float]:
         """:func:`scale_into` of the twist ``u`` on this cycle's rows (same result; no scaling: no copy)."""
@@ -552,7 +590,7 @@ class SafetyFilter:
     the deadline, and its answer passes the same checks; when it is rejected
     too (or there is none, or no time is left) the fallback is the candidate
     (closed-form tunnel law or the reference), rate-limited from the last
-    command and scaled into the hard set.  Whatever is sent passes
+    command and cut where that step leaves the hard set (:func:`step_into`).  Whatever is sent passes
     :func:`enforce_hard_limits`.
     """
 
@@ -656,7 +694,9 @@ class SafetyFilter:
             res.source = "fallback"
             self.stats.fallbacks += 1
             target = self.fallback_target(u_ref, tunnel) if candidate is None else candidate
-            u_cmd = self.fallback(np.array(target, dtype=float), np.array(u_prev, dtype=float))
+            prev = np.array(u_prev, dtype=float)
+            # along the rate-limited step, not towards 0: the hard rows and the deceleration bound both hold
+            u_cmd = b.hard.step_within(prev, self.fallback(np.array(target, dtype=float), prev))
             res.slack_n = np.zeros(2)
         else:
             assert sol is not None
