@@ -52,3 +52,32 @@ def test_run_stats_memory_is_fixed():
         return len(pickle.dumps(s))
 
     assert abs(size(20000) - size(200)) < 64  # a few bytes for larger counters
+
+
+def _pose_stats(pairs: list[tuple[list[float], list[float] | None]]) -> dict:
+    s = RunStats(0.01, None, 0.03)
+    for k, (est, true) in enumerate(pairs):
+        r = {"t_s": 0.01 * k, "est_position": est, "est_velocity": [0.0, 0.0, 0.0]}
+        if true is not None:
+            r["truth"] = {"walker_pose": true}
+        s.add(r)
+    return s.summary()
+
+
+def test_pose_error_against_the_truth_is_the_worst_instant_with_the_heading_wrapped():
+    """Issue 11's estimator bounds over a population come from these keys: the worst position error
+    [m], the worst heading error [deg] wrapped to (-180, 180] (359 deg against 1 deg is 2 deg, not
+    358), and the true path [m]; a NaN estimate is an infinite error; no truth (hardware): None."""
+    two_pi = 2.0 * np.pi
+    got = _pose_stats([
+        ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
+        ([1.03, 0.04, np.radians(359.0)], [1.0, 0.0, np.radians(1.0)]),  # 5 cm, 2 deg across the wrap
+        ([2.0, 0.01, two_pi * 3 + 0.01], [2.0, 0.0, 0.0]),  # 1 cm, 0.57 deg, three turns on
+    ])
+    assert got["pose_error_max_m"] == pytest.approx(0.05, abs=1e-12)
+    assert got["heading_error_max_deg"] == pytest.approx(2.0, abs=1e-9)
+    assert got["walker_path_m"] == pytest.approx(2.0, abs=1e-12)
+    bad = _pose_stats([([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]), ([float("nan"), 0.0, 0.0], [0.1, 0.0, 0.0])])
+    assert bad["pose_error_max_m"] == float("inf") and bad["heading_error_max_deg"] == 0.0
+    none = _pose_stats([([0.0, 0.0, 0.0], None)])
+    assert none["pose_error_max_m"] is None and none["heading_error_max_deg"] is None and none["walker_path_m"] is None

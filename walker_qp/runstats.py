@@ -63,6 +63,11 @@ class RunStats:
         self.fallback_cycles = 0
         self.records = 0
         self.fall = FallMetrics(fall_onset_s, rest_speed_mps)
+        #: the pose estimate's worst error against the simulator's truth (a simulated run only)
+        self.pose_error_max_m: float | None = None
+        self.heading_error_max_rad: float | None = None
+        self.path_m = 0.0  # the walker's true path length (the drift's scale)
+        self._last_xy: tuple[float, float] | None = None
 
     def add(self, r: Record) -> None:
         self.records += 1
@@ -76,6 +81,26 @@ class RunStats:
         if r.get("qp_source") == "fallback" or r.get("stop"):
             self.fallback_cycles += 1
         self.fall.update(r)
+        truth = r.get("truth")
+        if truth is not None and "walker_pose" in truth and "est_position" in r:
+            self._pose_error(r["est_position"], truth["walker_pose"])
+
+    def _pose_error(self, est: list[float], true: list[float]) -> None:
+        """Worst position [m] and heading [rad] error of the estimate, the heading wrapped to (-pi, pi]
+        (``math.remainder``), both at the same instant (the loop reads the truth at the measurement's
+        time); a non-finite estimate is an infinite error, not a skipped sample."""
+        x, y = float(true[0]), float(true[1])
+        if self._last_xy is not None:
+            self.path_m += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
+        self._last_xy = (x, y)
+        pos = math.hypot(float(est[0]) - x, float(est[1]) - y)
+        head = abs(math.remainder(float(est[2]) - float(true[2]), math.tau))
+        pos = pos if math.isfinite(pos) else math.inf
+        head = head if math.isfinite(head) else math.inf
+        self.pose_error_max_m = pos if self.pose_error_max_m is None else max(self.pose_error_max_m, pos)
+        self.heading_error_max_rad = (
+            head if self.heading_error_max_rad is None else max(self.heading_error_max_rad, head)
+        )
 
     def summary(self) -> dict[str, Any]:
         """The summary keys these statistics own."""
@@ -86,4 +111,10 @@ class RunStats:
             "step_us_p50": self.step_us.percentile(50),
             "step_us_p99": self.step_us.percentile(99),
             "time_in_fallback_s": self.dt_s * self.fallback_cycles,
+            # None on hardware (no truth): the estimator's error is known only in simulation
+            "pose_error_max_m": self.pose_error_max_m,
+            "walker_path_m": self.path_m if self._last_xy is not None else None,
+            "heading_error_max_deg": None
+            if self.heading_error_max_rad is None
+            else math.degrees(self.heading_error_max_rad),
         }

@@ -136,6 +136,12 @@ def _mean(vals: Sequence[float]) -> float | None:
     return float(np.mean(vals)) if len(vals) else None
 
 
+def _max_of(rows: Sequence[dict[str, Any]], key: str) -> float | None:
+    """The largest ``row[key]`` over the rows that have it (None: no row has it)."""
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return max(vals) if vals else None
+
+
 def _rate(key: str, k: int, n: int) -> dict[str, Any]:
     lo, hi = wilson_interval(k, n)
     return {key: (k / n if n else None), f"{key}_ci95": [lo, hi], f"{key}_n": [k, n]}
@@ -218,6 +224,24 @@ def summarize_trigger(
             "rebound_mps_max": max(rebound) if rebound else None,
             "peak_support_force_n_max": max((r["peak_support_force_n"] for r in falls + nofalls), default=0.0),
             "max_wheel_speed_mps": max((r["max_wheel_speed_mps"] for r in falls + nofalls), default=0.0),
+            # the pose estimate against the truth over whole trials (what the triggers read; issue 11)
+            "pose_error_m_max": _max_of(falls + nofalls, "pose_error_max_m"),
+            "pose_error_m_p95": _pct(
+                [r["pose_error_max_m"] for r in falls + nofalls if r.get("pose_error_max_m") is not None], 95
+            ),
+            # the worst error of a trial over that trial's whole path (>= 1 m): the odometry's drift per metre
+            "pose_error_per_path_max": max(
+                (
+                    r["pose_error_max_m"] / max(1.0, r["walker_path_m"])
+                    for r in falls + nofalls
+                    if r.get("pose_error_max_m") is not None and r.get("walker_path_m") is not None
+                ),
+                default=None,
+            ),
+            "heading_error_deg_max": _max_of(falls + nofalls, "heading_error_max_deg"),
+            "heading_error_deg_p95": _pct(
+                [r["heading_error_max_deg"] for r in falls + nofalls if r.get("heading_error_max_deg") is not None], 95
+            ),
             "peak_hand_force_n_max": max((r["peak_hand_force_n"] for r in falls + nofalls), default=0.0),
             # hands + rope on the walker frame; above the 80 N slip force real wheels would slide (not simulated)
             "walker_load_over_slip_trials": sum(
@@ -411,6 +435,13 @@ def text_report(reps: list[dict[str, Any]]) -> str:
             f"{f(r['response_time_s_mean'])}/{f(r['response_time_s_p95']):>10s} "
             f"{f(r['critical_distance_m_mean'], 3)}/{f(r['critical_distance_m_p95'], 3):>9s} "
             f"{f(r['rebound_mps_max']):>8s}"
+        )
+    lines.append("\npose estimate against the truth, worst of each trial (max / p95 over trials):")
+    for r in reps:
+        lines.append(
+            f"  {r['trigger']:12s} position {f(r.get('pose_error_m_max'), 3)} / {f(r.get('pose_error_m_p95'), 3)} m "
+            f"(at most {pc(r.get('pose_error_per_path_max'))} of the trial's path), "
+            f"heading {f(r.get('heading_error_deg_max'), 1)} / {f(r.get('heading_error_deg_p95'), 1)} deg"
         )
     for b in BREAKDOWNS:
         lines.append(f"\nby {b}: caught (sensitivity) per trigger; physics oracle, perfect detection")

@@ -95,6 +95,9 @@ def run_population_trial(
         "max_fall_excursion_m",
         "walking_time_s",
         "fallbacks",
+        "pose_error_max_m",
+        "heading_error_max_deg",
+        "walker_path_m",
         "sim_duration_s",
         "wall_time_s",
     )
