@@ -155,14 +155,16 @@ class EstimatorConfig:
         lo_open=True,
     )
     caster_reference_window_s: float = param(
-        0.0,
+        0.2,
         "s",
         "> 0: the odometry's caster-angle reference is the mean wheel-pair difference over the readings of the "
-        "first window_s after homing, not the first reading alone (0, the default: the first reading; issue 11). "
+        "first window_s after homing, not the first reading alone (0: the first reading; issue 11). "
         "That reading's +-1 cm noise (section 3.3) puts a fixed 1-3 deg error on each ASOC's heading: a sideways "
         "drift of up to ~5 % of the distance walked and a heading drift from their difference. 0.2 s (0.1/0.2/0.5 "
-        "compared on tuning seeds 101-103) removes it; not the default yet because one validation fall's support "
-        "law then rebounds at 0.050 m/s (docs/fall-prevention.md, estimator error bounds)",
+        "compared on tuning seeds 101-103; the default since the held walker's rest damping, with which the "
+        "validation fall that rebounded with it no longer does) keeps the worst pose error of the tuning no-fall "
+        "sessions at 0.21-0.25 m and 1.8-2.5 deg, against 0.68-1.38 m and 6.2-16.2 deg with the first reading "
+        "(docs/fall-prevention.md, estimator error bounds)",
         lo=0.0,
         hi=10.0,
     )
