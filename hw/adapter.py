@@ -18,8 +18,10 @@ E2E protected; this module reads all of that from it:
 
 Parts: :class:`Codec` (the DBC with cantools), :class:`Receiver` (the python-can
 listener: decode, then :class:`hw.inbox.Inbox` checks and stores) and
-:class:`CanPort` (transmit, and the notifier), and :class:`FastVirtualBus` (python-can's
-in-process ``virtual`` bus with a cheap per-receiver copy).  The traffic log is
+:class:`CanPort` (transmit, and the notifier), :class:`FastVirtualBus` (python-can's
+in-process ``virtual`` bus with a cheap per-receiver copy) and :class:`SocketPairBus` (a
+python-can bus between two processes of this machine: the simulated walker's process in a
+``--realtime`` run).  The traffic log is
 :mod:`hw.canlog`; the ``canopen`` stack (SDO, NMT) reaches the bus only through
 :meth:`CanPort.send_id` (:mod:`hw.sdo`).
 """
@@ -29,6 +31,9 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import select
+import socket
+import struct
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -517,3 +522,127 @@ class FastVirtualBus(VirtualBus):
                 all_sent = False
         if not all_sent:
             raise can.CanOperationError("Could not send message to one or more recipients")
+
+
+#: One frame on a :class:`SocketPairBus`: timestamp, identifier, flags, DLC, 8 data bytes.
+_WIRE = struct.Struct("<dIBB8s")
+_EXT, _RTR, _ERR = 1, 2, 4
+#: Socket buffer of a :class:`SocketPairBus` end [bytes]: ~0.5 s of 1 kHz traffic, so a peer that
+#: stalls for a moment does not make sends fail (a peer gone for longer: the watchdogs stop the walker).
+SOCKETPAIR_BUFFER = 4 * 1024 * 1024
+
+
+class SocketPairBus(can.BusABC):
+    """A python-can bus over one end of an ``AF_UNIX`` ``SOCK_SEQPACKET`` socket pair.
+
+    Two processes of one machine, one frame per datagram (kernel-ordered, never split, never
+    merged), no kernel module (SocketCAN's ``vcan`` is not everywhere) and none of python-can's
+    ``udp_multicast`` costs (msgpack, echo of one's own frames).  ``--realtime`` runs with the
+    simulated walker put the walker in a process of its own on such a pair (issue #13): the
+    controller still sees a python-can bus, the code path of real hardware.
+
+    Parameters
+    ----------
+    channel
+        The file descriptor of an inherited socket end (``python -m sim.walker_node --can
+        socketpair:FD``), when ``sock`` is not given.
+    sock
+        An open socket end (:meth:`pair`); the bus owns it and closes it on :meth:`shutdown`.
+
+    A peer that closed its end (its process ended or died) makes every receive raise
+    :class:`can.CanOperationError` (a receive error: the watchdogs stop the walker); a send
+    the socket cannot take now raises it too (counted by :class:`CanPort` as a transmit error).
+    """
+
+    def __init__(self, channel: Any = None, sock: socket.socket | None = None, **kwargs: Any) -> None:
+        if sock is None:
+            try:
+                sock = socket.socket(fileno=int(channel))
+            except (TypeError, ValueError, OSError) as e:
+                raise can.CanInitializationError(f"socketpair:{channel}: not an open socket descriptor ({e})") from e
+        kwargs.pop("bitrate", None)
+        kwargs.pop("receive_own_messages", None)
+        self._sock = sock
+        self._fd = sock.fileno()
+        self.peer_closed = False
+        self.channel_id = f"socketpair{self._fd}"
+        self.channel_info = f"socketpair fd {self._fd}"
+        super().__init__(channel=self.channel_id, **kwargs)
+
+    @classmethod
+    def pair(cls) -> tuple[SocketPairBus, socket.socket]:
+        """A bus on one end and the other end (for a child process: pass its ``fileno()``)."""
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        for s in (a, b):
+            for opt in (socket.SO_SNDBUF, socket.SO_RCVBUF):
+                try:
+                    s.setsockopt(socket.SOL_SOCKET, opt, SOCKETPAIR_BUFFER)
+                except OSError:
+                    pass
+        return cls(sock=a), b
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        flags = (_EXT if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0)
+        flags |= _ERR if msg.is_error_frame else 0
+        data = bytes(msg.data)
+        if len(data) > 8:
+            raise can.CanOperationError(f"socketpair: {len(data)} data bytes: classical CAN frames only")
+        try:
+            self._sock.send(_WIRE.pack(msg.timestamp, msg.arbitration_id, flags, len(data), data), socket.MSG_DONTWAIT)
+        except BlockingIOError as e:
+            raise can.CanOperationError("socketpair: the peer is not reading (send buffer full)") from e
+        except OSError as e:
+            raise can.CanOperationError(f"socketpair: {e.strerror or e}") from e
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.peer_closed:
+            if timeout:
+                time.sleep(min(timeout, 0.02))
+            raise can.CanOperationError("socketpair: the peer closed its end")
+        try:
+            raw = self._sock.recv(64, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            if timeout is not None and timeout <= 0:
+                return None, False
+            try:
+                ready, _, _ = select.select([self._fd], [], [], timeout)
+            except (OSError, ValueError) as e:
+                raise can.CanOperationError(f"socketpair: {e}") from e
+            if not ready:
+                return None, False
+            try:
+                raw = self._sock.recv(64, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return None, False
+            except OSError as e:
+                raise can.CanOperationError(f"socketpair: {e.strerror or e}") from e
+        except OSError as e:
+            raise can.CanOperationError(f"socketpair: {e.strerror or e}") from e
+        if not raw:
+            self.peer_closed = True
+            raise can.CanOperationError("socketpair: the peer closed its end")
+        if len(raw) != _WIRE.size:
+            raise can.CanOperationError(f"socketpair: a datagram of {len(raw)} bytes is not a frame")
+        stamp, fid, flags, dlc, data = _WIRE.unpack(raw)
+        msg = can.Message(
+            timestamp=stamp,
+            arbitration_id=fid,
+            is_extended_id=bool(flags & _EXT),
+            is_remote_frame=bool(flags & _RTR),
+            is_error_frame=bool(flags & _ERR),
+            dlc=dlc,
+            data=data[: min(dlc, 8)],
+            channel=self.channel_id,
+            is_rx=True,
+        )
+        return msg, False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        try:
+            self._sock.close()
+        except OSError:
+            pass

@@ -42,7 +42,7 @@ from hw.canlog import CanLog
 from hw.cia import CW_ENABLE_OPERATION, FC_SDO_RX, FC_SDO_TX, NMT_OPERATIONAL, cia402_state
 from hw.master import Master
 from hw.nodes import NodeConfig, load_nodes
-from hw.realtime import Pacer, restore
+from hw.realtime import Pacer, demote_helpers, restore
 from hw.watchdog import Watchdog
 from walker_qp.config import WalkerConfig
 from walker_qp.controller import FAULT_BITS
@@ -189,6 +189,8 @@ class CanBackend(WalkerBackend):
         except BaseException:
             self._release()
             raise
+        if realtime:
+            demote_helpers()  # the notifier and the log writers below the control thread (hw.realtime)
         self.master = Master(self, required_nodes, self.nodes)
         self.watchdog = Watchdog(cdc, cfg, self.estop_supervised)
         self.pacer = Pacer(self.dt_s, c.late_after_s) if realtime else None

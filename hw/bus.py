@@ -19,7 +19,7 @@ from typing import Any
 
 import can
 
-from hw.adapter import Codec, FastVirtualBus
+from hw.adapter import Codec, FastVirtualBus, SocketPairBus
 from walker_qp.config import CanConfig
 from walker_qp.errors import HardwareError
 
@@ -28,6 +28,10 @@ SIM_CHANNEL = "walker_qp_sim"
 
 #: ``--can`` values that select the in-memory simulator (no bus at all).
 NO_BUS = ("none", "memory")
+
+#: Interfaces of our own (:mod:`hw.adapter`), besides python-can's: ``socketpair:FD`` is the
+#: inherited end of the socket pair a simulated walker process is given (``python -m sim.walker_node``).
+OWN_INTERFACES = ("socketpair",)
 
 #: A bus load above this fraction of the bitrate is warned about.
 LOAD_WARN = 0.70
@@ -105,7 +109,7 @@ def resolve_bus(
     interface = interface.strip().lower()
     if interface == "auto":
         return BusSpec(None, None, bitrate, context=channel or None, options=options)
-    if interface not in can.VALID_INTERFACES:
+    if interface not in can.VALID_INTERFACES and interface not in OWN_INTERFACES:
         raise HardwareError(
             f"--can {text!r}: unknown python-can interface {interface!r}; known: "
             f"{', '.join(sorted(can.VALID_INTERFACES))} (or 'auto' for python-can's config, "
@@ -189,6 +193,8 @@ def open_bus(spec: BusSpec) -> can.BusABC:
     else:
         kwargs.setdefault("receive_own_messages", False)
     try:
+        if spec.interface == "socketpair":
+            return SocketPairBus(channel=spec.channel)
         if spec.interface == "virtual" and spec.context is None:
             kwargs.pop("interface")
             return FastVirtualBus(**kwargs)

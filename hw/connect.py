@@ -9,6 +9,8 @@ not import ``sim``).
 
 from __future__ import annotations
 
+import os
+import socket
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -16,7 +18,7 @@ from typing import Any
 
 import can
 
-from hw.adapter import Codec, logger
+from hw.adapter import Codec, SocketPairBus, logger
 from hw.backend import CanBackend, SimNode
 from hw.bus import BusSpec, bus_bitrate, bus_load, open_bus, resolve_bus
 from hw.nodes import load_nodes
@@ -26,6 +28,9 @@ from walker_qp.errors import HardwareError
 
 #: Builds the simulated node on its own bus: ``factory(bus, codec, mode)``.
 NodeFactory = Callable[[can.BusABC, Codec, str], SimNode]
+#: Starts the simulated node in a process of its own on the given socket end:
+#: ``factory(peer, fifo_priority, cpu)``.
+ProcessFactory = Callable[[socket.socket, int, int], SimNode]
 
 
 def make_can_backend(
@@ -42,6 +47,7 @@ def make_can_backend(
     sim_node: bool | None = None,
     quiet: bool = False,
     nodes_dir: str | Path | None = None,
+    process_factory: ProcessFactory | None = None,
 ) -> CanBackend:
     """Open the bus ``--can`` (or ``[can]``) names and build the backend; print the bus load.
 
@@ -70,6 +76,11 @@ def make_can_backend(
         No bus-load and summary lines on stderr.
     nodes_dir
         Node configuration files (default: the shipped ``hw/nodes``).
+    process_factory
+        With ``realtime`` on the simulated walker's ``virtual`` bus (no hardware named, no
+        ``--sim-node``): the node runs in a process of its own on a :class:`hw.adapter.SocketPairBus`
+        instead of in this one, so it does not share this interpreter's lock with the control thread
+        (issue #13).  Simulated-time runs keep the in-process, SYNC-driven node (deterministic).
     """
     spec = resolve_bus(can_arg, cfg.can, bitrate, options)
     if spec is None:
@@ -85,16 +96,29 @@ def make_can_backend(
         print(load.describe(spec.label), file=sys.stderr)
     elif load.overloaded:
         logger.warning(load.describe(spec.label))
+    node = None
+    own_process = bool(realtime and want_node and spec.simulated and sim_node is None and process_factory is not None)
+    label = spec.label
+    if own_process:  # started before the real-time setup: the child must not inherit this thread's
+        assert process_factory is not None  # SCHED_FIFO and CPU while it imports (it sets its own)
+        bus, peer = SocketPairBus.pair()
+        label = f"{spec.label} (simulated walker in its own process, socketpair)"
+        try:
+            node = process_factory(peer, _node_priority(cfg.can.sched_fifo_priority), _node_cpu(cfg.can.cpu))
+        except BaseException:
+            peer.close()
+            bus.shutdown()
+            raise
     rt: dict[str, str] = {}
     if realtime:
         rt = configure_realtime(cfg.can.sched_fifo_priority, cfg.can.cpu)
         for key, text in rt.items():
             if not quiet:
                 print(f"realtime {key}: {text}", file=sys.stderr)
-    bus = open_bus(spec)
-    node = None
+    if not own_process:
+        bus = open_bus(spec)
     try:
-        if want_node:
+        if want_node and not own_process:
             assert node_factory is not None
             node_bus = open_bus(BusSpec(spec.interface, spec.channel, spec.bitrate, spec.context, spec.options))
             try:
@@ -103,6 +127,8 @@ def make_can_backend(
                 node_bus.shutdown()
                 raise
     except BaseException:
+        if node is not None:
+            node.stop()
         bus.shutdown()
         if realtime:
             restore()
@@ -115,7 +141,7 @@ def make_can_backend(
             node,
             realtime=realtime,
             log_path=log_path,
-            label=spec.label,
+            label=label,
             load=load,
             realtime_report=rt,
             quiet=quiet,
@@ -123,6 +149,21 @@ def make_can_backend(
             nodes=nodes,
         )
     except BaseException:
+        if node is not None:
+            node.stop()  # idempotent: the backend may have stopped it already
         if realtime:
             restore()
         raise
+
+
+def _node_priority(control_priority: int) -> int:
+    """The simulated node process's SCHED_FIFO priority: below the control thread's (0: none)."""
+    return max(1, control_priority - 10) if control_priority > 0 else 0
+
+
+def _node_cpu(control_cpu: int) -> int:
+    """The simulated node process's CPU: another one than the pinned control thread's (-1: none)."""
+    if control_cpu < 0 or not hasattr(os, "sched_getaffinity"):
+        return -1
+    others = sorted(c for c in os.sched_getaffinity(0) | {control_cpu} if c != control_cpu)
+    return others[0] if others else -1

@@ -9,7 +9,14 @@
 * Threads started afterwards (receive notifier, traffic log, simulated node)
   inherit the policy on purpose: with one interpreter lock, a helper thread at
   normal priority that is preempted while holding it would stall the control
-  thread (priority inversion).
+  thread (priority inversion).  :func:`demote_helpers` then puts every other
+  thread of the process one priority below the control thread, on its CPU: a
+  helper still cannot be preempted by another process while it holds the lock,
+  and the control thread, woken at its deadline, preempts it.
+* The interpreter's switch interval (how long a thread that wants the lock
+  waits before it asks the holder to drop it; 5 ms by default) is set to
+  :data:`SWITCH_INTERVAL_S` for a real-time run: a SCHED_FIFO control thread
+  otherwise waits up to 5 ms for a helper thread's lock (issue #13).
 
 The garbage collector is kept out of the loop by the loop itself
 (``walker_qp.loop.run_loop`` disables it and collects between cycles).
@@ -22,6 +29,7 @@ import ctypes.util
 import math
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -138,6 +146,9 @@ class Pacer:
 
 _ORIGINAL: dict[str, Any] = {}
 
+#: The interpreter's switch interval in a real-time run [s] (CPython's default is 5 ms).
+SWITCH_INTERVAL_S = 0.0001
+
 
 def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool = True) -> dict[str, str]:
     """Ask for real-time scheduling for the calling thread (and the threads it starts).
@@ -158,6 +169,8 @@ def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool 
         or a sentence saying why not and how to permit it.  Never raises.
     """
     out: dict[str, str] = {}
+    _ORIGINAL.setdefault("switch", sys.getswitchinterval())
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     linux = sys.platform.startswith("linux") and hasattr(os, "sched_setscheduler")
     if fifo_priority > 0:
         if not linux:
@@ -201,6 +214,40 @@ def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool 
     return out
 
 
+def demote_helpers(control_thread: threading.Thread | None = None) -> int:
+    """Every other thread of this process one SCHED_FIFO priority below ``control_thread`` (default:
+    the caller), on its CPU, when :func:`configure_realtime` gave it SCHED_FIFO; returns how many.
+
+    Threads created before the real-time setup (the cycle log's writers) run at normal priority and
+    can be preempted by any process while they hold the interpreter lock, stalling the control
+    thread for a scheduler slice (a 157 ms SYNC at 1 kHz, load 5); threads created after it inherit
+    the control thread's own priority, and SCHED_FIFO threads of equal priority do not preempt each
+    other, so the control thread, woken at its deadline, waited for a helper to block.
+    """
+    if "policy" not in _ORIGINAL or not hasattr(os, "sched_setscheduler"):
+        return 0
+    me = control_thread or threading.current_thread()
+    try:
+        prio = os.sched_getparam(me.native_id or 0).sched_priority
+        cpus = os.sched_getaffinity(me.native_id or 0)
+    except OSError:
+        return 0
+    if prio <= 1:
+        return 0
+    done = 0
+    for t in threading.enumerate():
+        if t is me or not t.native_id:
+            continue
+        try:
+            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(prio - 1))
+            if "affinity" in _ORIGINAL:
+                os.sched_setaffinity(t.native_id, cpus)
+            done += 1
+        except OSError:  # a thread that just ended
+            pass
+    return done
+
+
 def _undo() -> None:
     try:
         if "policy" in _ORIGINAL:
@@ -215,6 +262,8 @@ def _undo() -> None:
 def restore() -> None:
     """Undo :func:`configure_realtime` for the calling thread (end of a run; tests)."""
     _undo()
+    if "switch" in _ORIGINAL:
+        sys.setswitchinterval(_ORIGINAL["switch"])
     if _ORIGINAL.pop("mlock", False) and _LIBC is not None:
         _LIBC.munlockall()
     _ORIGINAL.clear()

@@ -53,8 +53,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import marshal
 import math
+import pickle
+import select
 import signal
+import socket
+import subprocess
 import sys
 import threading
 import time
@@ -86,6 +91,7 @@ from hw.sdo import SdoServers
 from sim.backend import SimWorld
 from sim.scenario import Scenario
 from walker_qp.config import WalkerConfig
+from walker_qp.errors import HardwareError
 
 
 @dataclass
@@ -294,6 +300,8 @@ class SimCanNode:
         self.answer_seq = 0
         self.answered_names: frozenset[str] = frozenset()
         self._sent_now: set[str] | None = None
+        #: called (under the node's lock) after each SYNC is answered: the node process sends its truth
+        self.after_sync: Callable[[], None] | None = None
         self._rng = np.random.default_rng(12345 if seed is None else seed + 7919)
         self._frozen: dict[str, bytes] = {}
         self._count: dict[str, int] = {}
@@ -474,6 +482,8 @@ class SimCanNode:
                 self._sent_now = None
                 self.answer_seq += 1
                 self._answered.notify_all()
+                if self.after_sync is not None:
+                    self.after_sync()
 
     def answered(self, seq: int, timeout_s: float) -> frozenset[str] | None:
         """Wait until a SYNC after the ``seq``-th has been answered: the frames that answer sent (None: timeout)."""
@@ -653,6 +663,203 @@ def node_factory(
     return build
 
 
+#: Longest wait for the simulated walker process to be on the bus [s] (its imports take ~0.6 s idle).
+START_TIMEOUT_S = 20.0
+
+
+class SimNodeProcess:
+    """The simulated walker in a process of its own, on the other end of the controller's socket pair.
+
+    What ``--realtime`` runs with no hardware named (issue #13): in the controller's process the
+    node's plant, patient and frames shared one interpreter lock with the control thread, and the
+    1 kHz loop could not keep its deadlines.  The child is ``python -m sim.walker_node --can
+    socketpair:FD --mode free``, given the controller's configuration, scenario and seed (pickled
+    on its stdin).  A second socket pair (the control channel) carries the node's ground truth
+    after every SYNC it answers (for the cycle log and the fall metrics, as the in-process node's
+    :meth:`SimCanNode.truth`) and ``reset`` the other way; closing it ends the child.
+
+    Parameters
+    ----------
+    peer
+        The node's end of the bus socket pair (:meth:`hw.adapter.SocketPairBus.pair`); handed to
+        the child and closed here.
+    cfg, scenario, seed, ft_bias
+        As :class:`SimCanNode`.
+    fifo_priority, cpu
+        Real-time settings for the child (``SCHED_FIFO`` priority, CPU; 0 / -1: none).
+
+    The child ends when the control channel closes (:meth:`stop`, or this process dies: the kernel
+    closes its ends), and its bus end then reads end-of-file on this side: a receive error, which
+    the watchdogs turn into a safe stop if the walk is still on.
+    """
+
+    mode = "free"
+
+    def __init__(
+        self,
+        peer: socket.socket,
+        cfg: WalkerConfig,
+        scenario: Scenario,
+        seed: int | None = None,
+        ft_bias: tuple[float, ...] | None = None,
+        fifo_priority: int = 0,
+        cpu: int = -1,
+    ) -> None:
+        self._truth: dict[str, Any] | None = None
+        self._ready = False
+        self.closed = False
+        self.summary: dict[str, Any] = {}
+        self.exit_code: int | None = None
+        ctl, child_ctl = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self._ctl = ctl
+        root = str(Path(__file__).resolve().parent.parent)
+        cmd = [
+            sys.executable,
+            "-c",
+            "import sys; sys.path.insert(0, sys.argv.pop(1)); import sim.walker_node as m; sys.exit(m.main())",
+            root,
+            "--can",
+            f"socketpair:{peer.fileno()}",
+            "--control-fd",
+            str(child_ctl.fileno()),
+            "--setup-stdin",
+            "--mode",
+            "free",
+            "--idle-s",
+            "0",
+            "--max-s",
+            "86400",
+        ]
+        if fifo_priority > 0:
+            cmd += ["--sched-fifo", str(fifo_priority)]
+        if cpu >= 0:
+            cmd += ["--cpu", str(cpu)]
+        try:
+            self.proc = subprocess.Popen(
+                cmd,
+                pass_fds=(peer.fileno(), child_ctl.fileno()),
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                close_fds=True,
+                start_new_session=True,  # a Ctrl-C is the controller's to handle (its stop needs the node)
+            )
+        except BaseException:
+            ctl.close()
+            raise
+        finally:
+            child_ctl.close()
+            peer.close()
+        try:
+            assert self.proc.stdin is not None
+            self.proc.stdin.write(pickle.dumps((cfg, scenario, seed, ft_bias)))
+            self.proc.stdin.close()
+        except (OSError, ValueError):
+            pass  # the child is already gone: the master reports the silent nodes
+        self.proc.stdin = None  # closed: communicate() must not flush it
+
+    def start(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        """Wait until the child's walker is on the bus (its ``ready`` line), so the master's boot
+        timeout starts with nodes that can answer, not with a child still importing.
+
+        Raises
+        ------
+        HardwareError
+            When the child ends or is not ready within ``timeout_s`` (it is stopped first).
+        """
+        if self._ready:
+            return
+        out = self.proc.stdout
+        assert out is not None
+        deadline = time.monotonic() + timeout_s
+        line = b""
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([out], [], [], max(0.0, deadline - time.monotonic()))
+            if not ready:
+                break
+            line = out.readline()
+            if not line or b'"ready"' in line:
+                break
+        if b'"ready"' in line:
+            self._ready = True
+            return
+        code = self.proc.poll()
+        self.stop(timeout_s=0.5)
+        raise HardwareError(
+            "the simulated walker process "
+            + (
+                f"ended with exit code {code} before it was ready"
+                if code is not None
+                else f"was not ready within {timeout_s:.0f} s"
+            )
+            + " (its error is above, on stderr)"
+        )
+
+    def reset(self) -> None:
+        """Power-cycle the child's walker (world back to its start, every node boots again)."""
+        try:
+            self._ctl.send(b"reset", socket.MSG_DONTWAIT)
+        except OSError:
+            pass
+
+    def truth(self) -> dict[str, Any] | None:
+        """The child's ground truth at the last SYNC it answered (None before the first)."""
+        latest = None
+        while True:
+            try:
+                raw = self._ctl.recv(65536, socket.MSG_DONTWAIT)
+            except OSError:  # nothing new (BlockingIOError), or the channel is gone
+                break
+            if not raw:
+                break
+            latest = raw
+        if latest is not None:
+            try:
+                self._truth = marshal.loads(latest)
+            except (ValueError, EOFError, TypeError):
+                pass
+        return self._truth
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        """End the child (close the control channel; terminate, then kill, if it lingers); idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self._ctl.close()
+        finally:
+            try:
+                out, _ = self.proc.communicate(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.terminate()
+                try:
+                    out, _ = self.proc.communicate(timeout=1.0)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    out, _ = self.proc.communicate()
+            self.exit_code = self.proc.returncode
+            for line in reversed((out or b"").decode(errors="replace").splitlines()):
+                if line.startswith("{") and '"ready"' not in line:
+                    try:
+                        self.summary = json.loads(line)
+                    except ValueError:
+                        pass
+                    break
+
+
+def process_factory(
+    cfg: WalkerConfig,
+    scenario: Scenario,
+    seed: int | None = None,
+    ft_bias: tuple[float, ...] | None = None,
+) -> Callable[[socket.socket, int, int], SimNodeProcess]:
+    """A ``factory(peer, fifo_priority, cpu)`` for :func:`hw.connect.make_can_backend`'s node process."""
+
+    def build(peer: socket.socket, fifo_priority: int, cpu: int) -> SimNodeProcess:
+        return SimNodeProcess(peer, cfg, scenario, seed, ft_bias, fifo_priority, cpu)
+
+    return build
+
+
 # -- the simulated walker in a process of its own ------------------------------------------------------
 def _at(text: str, what: str) -> tuple[str, float]:
     """``NAME@SECONDS`` (seconds of walking)."""
@@ -665,6 +872,33 @@ def _at(text: str, what: str) -> tuple[str, float]:
         print(f"error: {what} {text!r}: expected NAME@SECONDS (seconds of walking, >= 0)", file=sys.stderr)
         raise SystemExit(2)
     return name, t_s
+
+
+def _truth_sender(node: SimCanNode, ctl: socket.socket) -> Callable[[], None]:
+    """After each SYNC answer: the world's truth to the controller (dropped when it is not reading)."""
+
+    def send() -> None:
+        try:
+            ctl.send(marshal.dumps(node.world.truth()), socket.MSG_DONTWAIT)
+        except (OSError, ValueError):
+            pass
+
+    return send
+
+
+def _control(node: SimCanNode, ctl: socket.socket) -> bool:
+    """Serve the control channel; False once the controller closed it."""
+    while True:
+        try:
+            msg = ctl.recv(64, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return True
+        except OSError:
+            return False
+        if not msg:
+            return False
+        if msg == b"reset":
+            node.reset()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -716,6 +950,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--silent-at", action="append", default=[], metavar="NODE@S", help="NODE goes silent after S s of walking"
     )
     p.add_argument("--stock-ft", action="store_true", help="a stock F/T sensor: no E2E bytes in its TPDOs")
+    p.add_argument(
+        "--setup-stdin",
+        action="store_true",
+        help="read the pickled (config, scenario, seed, ft_bias) on stdin (the controller's own child; not for users)",
+    )
+    p.add_argument(
+        "--control-fd",
+        type=int,
+        default=-1,
+        metavar="FD",
+        help="control channel (a socket end) from the controller: truth out, 'reset' in; its close ends the node",
+    )
+    p.add_argument("--sched-fifo", type=int, default=0, metavar="P", help="SCHED_FIFO priority for the node (0: none)")
+    p.add_argument("--cpu", type=int, default=-1, metavar="N", help="pin the node to this CPU (-1: no pinning)")
     p.add_argument("--max-s", type=float, default=120.0, help="exit after this many seconds whatever happens")
     p.add_argument(
         "--idle-s",
@@ -753,11 +1001,23 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, lambda *_: stop.set())
     node = None
+    ctl = None
+    ft_bias = None
     try:
-        scenario = load_scenario(args.scenario) if args.scenario else shipped("default")
-        cfg = load_config(args.config)
-        if scenario.controller:
-            cfg = merge(cfg, scenario.controller)
+        if args.control_fd >= 0:
+            ctl = socket.socket(fileno=args.control_fd)
+        if args.sched_fifo or args.cpu >= 0:  # before any thread starts: the node's threads inherit it
+            from hw.realtime import configure_realtime
+
+            configure_realtime(args.sched_fifo, args.cpu)
+        if args.setup_stdin:  # the controller's own child: its configuration, not a file's
+            cfg, scenario, seed, ft_bias = pickle.load(sys.stdin.buffer)
+            args.seed = seed
+        else:
+            scenario = load_scenario(args.scenario) if args.scenario else shipped("default")
+            cfg = load_config(args.config)
+            if scenario.controller:
+                cfg = merge(cfg, scenario.controller)
         options = parse_options(args.can_opt)
         spec = resolve_bus(args.can, cfg.can, None, options)
         if spec is None:
@@ -779,10 +1039,13 @@ def main(argv: list[str] | None = None) -> int:
                 mode=args.mode,
                 ft_e2e=not args.stock_ft,
                 powered=args.boot_delay <= 0,
+                ft_bias=ft_bias,
             )
         except BaseException:
             bus.shutdown()
             raise
+        if ctl is not None:
+            node.after_sync = _truth_sender(node, ctl)
         if attacks:
             node.attacker = Attacker(open_bus(spec), codec)
         node.start()
@@ -799,6 +1062,8 @@ def main(argv: list[str] | None = None) -> int:
             now = time.monotonic()
             if now - t0 > args.max_s:
                 break
+            if ctl is not None and not _control(node, ctl):
+                break  # the controller closed the channel (or died): power off
             if heard is None and node.receiver.received > 0:
                 heard = now  # the controller is up: the late boot counts from here
             if not node.drives[0].powered and heard is not None and now - heard >= args.boot_delay:
@@ -824,6 +1089,8 @@ def main(argv: list[str] | None = None) -> int:
                     break
     finally:
         node.stop()
+        if ctl is not None:
+            ctl.close()
     print(
         json.dumps(
             {

@@ -174,7 +174,7 @@ def make_backend(args: argparse.Namespace, cfg: WalkerConfig, scenario: Any) -> 
     if getattr(args, "backend", "can") == "memory" or (can_arg or "").strip().lower() in ("none", "memory"):
         return InMemoryBackend(cfg, scenario, seed=args.seed)
     from hw.connect import make_can_backend
-    from sim.walker_node import node_factory
+    from sim.walker_node import node_factory, process_factory
 
     if flags:
         cfg = merge(cfg, flags)
@@ -201,6 +201,7 @@ def make_backend(args: argparse.Namespace, cfg: WalkerConfig, scenario: Any) -> 
         node_factory=node_factory(cfg, scenario, args.seed),
         sim_node=True if getattr(args, "sim_node", False) else None,
         nodes_dir=getattr(args, "can_nodes", None),
+        process_factory=process_factory(cfg, scenario, args.seed),
     )
 
 
