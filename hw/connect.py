@@ -97,6 +97,7 @@ def make_can_backend(
     elif load.overloaded:
         logger.warning(load.describe(spec.label))
     node = None
+    bus: can.BusABC
     own_process = bool(realtime and want_node and spec.simulated and sim_node is None and process_factory is not None)
     label = spec.label
     if own_process:  # started before the real-time setup: the child must not inherit this thread's
