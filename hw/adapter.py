@@ -524,8 +524,8 @@ class FastVirtualBus(VirtualBus):
             raise can.CanOperationError("Could not send message to one or more recipients")
 
 
-#: One frame on a :class:`SocketPairBus`: timestamp, identifier, flags, DLC, 8 data bytes.
-_WIRE = struct.Struct("<dIBB8s")
+#: One frame on a :class:`SocketPairBus`: timestamp, identifier, flags, DLC, data length, 8 data bytes.
+_WIRE = struct.Struct("<dIBBB8s")
 _EXT, _RTR, _ERR = 1, 2, 4
 #: Socket buffer of a :class:`SocketPairBus` end [bytes]: ~0.5 s of 1 kHz traffic, so a peer that
 #: stalls for a moment does not make sends fail (a peer gone for longer: the watchdogs stop the walker).
@@ -591,7 +591,9 @@ class SocketPairBus(can.BusABC):
         if len(data) > 8:
             raise can.CanOperationError(f"socketpair: {len(data)} data bytes: classical CAN frames only")
         try:
-            self._sock.send(_WIRE.pack(msg.timestamp, msg.arbitration_id, flags, len(data), data), socket.MSG_DONTWAIT)
+            self._sock.send(
+                _WIRE.pack(msg.timestamp, msg.arbitration_id, flags, msg.dlc, len(data), data), socket.MSG_DONTWAIT
+            )
         except BlockingIOError as e:
             raise can.CanOperationError("socketpair: the peer is not reading (send buffer full)") from e
         except OSError as e:
@@ -600,7 +602,7 @@ class SocketPairBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self.peer_closed:
             if timeout:
-                time.sleep(min(timeout, 0.02))
+                time.sleep(min(timeout, 0.02))  # a dead peer must not spin a receive loop
             raise can.CanOperationError("socketpair: the peer closed its end")
         try:
             raw = self._sock.recv(64, socket.MSG_DONTWAIT)
@@ -617,8 +619,12 @@ class SocketPairBus(can.BusABC):
                 raw = self._sock.recv(64, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 return None, False
+            except (ConnectionResetError, BrokenPipeError):
+                raw = b""
             except OSError as e:
                 raise can.CanOperationError(f"socketpair: {e.strerror or e}") from e
+        except (ConnectionResetError, BrokenPipeError):  # closed with frames of ours unread
+            raw = b""
         except OSError as e:
             raise can.CanOperationError(f"socketpair: {e.strerror or e}") from e
         if not raw:
@@ -626,7 +632,7 @@ class SocketPairBus(can.BusABC):
             raise can.CanOperationError("socketpair: the peer closed its end")
         if len(raw) != _WIRE.size:
             raise can.CanOperationError(f"socketpair: a datagram of {len(raw)} bytes is not a frame")
-        stamp, fid, flags, dlc, data = _WIRE.unpack(raw)
+        stamp, fid, flags, dlc, size, data = _WIRE.unpack(raw)
         msg = can.Message(
             timestamp=stamp,
             arbitration_id=fid,
@@ -634,7 +640,7 @@ class SocketPairBus(can.BusABC):
             is_remote_frame=bool(flags & _RTR),
             is_error_frame=bool(flags & _ERR),
             dlc=dlc,
-            data=data[: min(dlc, 8)],
+            data=data[: min(size, 8)],
             channel=self.channel_id,
             is_rx=True,
         )

@@ -1049,6 +1049,12 @@ def main(argv: list[str] | None = None) -> int:
         if attacks:
             node.attacker = Attacker(open_bus(spec), codec)
         node.start()
+        if args.sched_fifo > 1:  # the receive thread (SYNC answers) above the world thread and this one
+            from hw.realtime import demote_helpers
+
+            rx = next((t for t in threading.enumerate() if t.name.startswith("Notifier for bus")), None)
+            if rx is not None:
+                demote_helpers(rx)
     except WalkerError as e:
         print(f"error: {e}", file=sys.stderr)
         if node is not None:

@@ -1,7 +1,8 @@
 """Shared test fixtures.
 
-* ``no_can_leaks`` (autouse): every python-can bus a test opens is shut down and
-  no notifier / walker_qp helper thread outlives the test.
+* ``no_can_leaks`` (autouse): every python-can bus a test opens is shut down, no
+  notifier / walker_qp helper thread outlives the test, and no child process either
+  (the simulated walker's own process, issue #13).
 * ``QueueBus``: a queue-backed fake python-can bus whose two ends can drop
   frames in transit, refuse to send (bus-off), fail on receive and report any
   interface state -- the faults a ``virtual`` bus cannot show.
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import copy
+import os
 import queue
 import threading
 import time
@@ -27,6 +29,32 @@ def _helper_threads() -> dict[int, threading.Thread]:
             if t.name.startswith("Notifier for bus") or t.name.startswith("walker_qp")}
 
 
+def _live_children() -> dict[int, str]:
+    """This process's child processes that are not yet reaped zombies: pid -> command line."""
+    out: dict[int, str] = {}
+    try:
+        tasks = os.listdir(f"/proc/{os.getpid()}/task")
+    except OSError:  # not Linux: nothing to check
+        return out
+    for tid in tasks:
+        try:
+            with open(f"/proc/{os.getpid()}/task/{tid}/children") as f:
+                pids = [int(p) for p in f.read().split()]
+        except OSError:
+            continue
+        for pid in pids:
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    state = f.read().rsplit(")", 1)[1].split()[0]
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    cmd = f.read().replace(b"\0", b" ").decode(errors="replace")[:200]
+            except (OSError, IndexError):
+                continue
+            if state != "Z":
+                out[pid] = cmd
+    return out
+
+
 @pytest.fixture(autouse=True)
 def no_can_leaks(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """Fail a test that leaves a python-can bus open or a bus thread running."""
@@ -39,6 +67,7 @@ def no_can_leaks(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
 
     monkeypatch.setattr(can.BusABC, "__init__", tracking_init)
     before = set(_helper_threads())
+    children_before = set(_live_children())
     yield
     still_open = [b for b in list(created) if not getattr(b, "_is_shutdown", True)]
     for b in list(still_open):
@@ -56,8 +85,15 @@ def no_can_leaks(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
         if not leaked:
             break
         next(iter(leaked.values())).join(0.05)
+    children: dict[int, str] = {}
+    while True:
+        children = {p: c for p, c in _live_children().items() if p not in children_before}
+        if not children or time.monotonic() >= deadline:
+            break
+        time.sleep(0.05)
     assert not still_open, f"python-can bus(es) left open: {[b.channel_info for b in still_open]}"
     assert not leaked, f"threads left running: {[t.name for t in leaked.values()]}"
+    assert not children, f"child process(es) left running: {children}"
 
 
 class QueueBus(can.BusABC):
