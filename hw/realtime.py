@@ -18,6 +18,12 @@
   :data:`SWITCH_INTERVAL_S` for a real-time run: a SCHED_FIFO control thread
   otherwise waits up to 5 ms for a helper thread's lock (issue #13).
 
+* OpenBLAS (numpy's and scipy's) is held to one thread in a real-time process
+  (:func:`single_thread_blas`), and warmed up before memory is locked: its worker
+  threads, created at normal priority, made the SCHED_FIFO control thread spin
+  until they ran (a first controller step of 28-165 ms, where one thread takes
+  0.6 ms), and its first buffer, allocated after ``mlockall``, cost 12 ms.
+
 The garbage collector is kept out of the loop by the loop itself
 (``walker_qp.loop.run_loop`` disables it and collects between cycles).
 """
@@ -150,6 +156,59 @@ _ORIGINAL: dict[str, Any] = {}
 SWITCH_INTERVAL_S = 0.0001
 
 
+#: Names under which the OpenBLAS builds numpy and scipy ship export ``openblas_set_num_threads``.
+_BLAS_SET_THREADS = (
+    "openblas_set_num_threads",
+    "openblas_set_num_threads64_",
+    "scipy_openblas_set_num_threads",
+    "scipy_openblas_set_num_threads64_",
+)
+
+
+_BLAS_BEFORE: dict[str, tuple[Any, int]] = {}
+
+
+def single_thread_blas() -> int:
+    """Hold every OpenBLAS loaded in this process to one thread; returns how many libraries were set.
+
+    The control step's products are of 3x3 to 10x10 matrices: a second BLAS thread cannot make
+    them faster, and in a real-time process it is a thread at normal priority the SCHED_FIFO
+    control thread waits for.  What ``threadpoolctl`` does, for the one library family numpy and
+    scipy ship (found in ``/proc/self/maps``).
+    """
+    done = 0
+    seen: set[str] = set()
+    try:
+        with open("/proc/self/maps") as f:
+            paths = [ln.split()[5] for ln in f if len(ln.split()) >= 6]
+    except OSError:
+        return 0
+    for path in paths:
+        if "openblas" not in path.lower() or path in seen:
+            continue
+        seen.add(path)
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SET_THREADS:
+            fn = getattr(lib, name, None)
+            if fn is None:
+                continue
+            fn.argtypes = [ctypes.c_int]
+            fn.restype = None
+            get = getattr(lib, name.replace("_set_", "_get_"), None)
+            if get is not None:
+                get.restype = ctypes.c_int
+                _BLAS_BEFORE.setdefault(path, (fn, int(get())))
+            fn(1)
+            done += 1
+            break
+    # warm-up: the first product allocates BLAS's buffer; before mlockall that is a plain allocation
+    np.dot(np.ones((10, 3)), np.ones((3, 10)))
+    return done
+
+
 def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool = True) -> dict[str, str]:
     """Ask for real-time scheduling for the calling thread (and the threads it starts).
 
@@ -171,6 +230,8 @@ def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool 
     out: dict[str, str] = {}
     _ORIGINAL.setdefault("switch", sys.getswitchinterval())
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    if single_thread_blas():
+        out["blas"] = "OpenBLAS held to one thread"
     linux = sys.platform.startswith("linux") and hasattr(os, "sched_setscheduler")
     if fifo_priority > 0:
         if not linux:
@@ -264,6 +325,9 @@ def restore() -> None:
     _undo()
     if "switch" in _ORIGINAL:
         sys.setswitchinterval(_ORIGINAL["switch"])
+    for fn, n in _BLAS_BEFORE.values():
+        fn(n)
+    _BLAS_BEFORE.clear()
     if _ORIGINAL.pop("mlock", False) and _LIBC is not None:
         _LIBC.munlockall()
     _ORIGINAL.clear()

@@ -55,6 +55,7 @@ import argparse
 import json
 import marshal
 import math
+import os
 import pickle
 import select
 import signal
@@ -737,6 +738,7 @@ class SimNodeProcess:
         try:
             self.proc = subprocess.Popen(
                 cmd,
+                env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},  # its products are small (hw.realtime)
                 pass_fds=(peer.fileno(), child_ctl.fileno()),
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,

@@ -2,9 +2,43 @@
 
 from __future__ import annotations
 
+import ctypes
+import sys
 import time
 
+import numpy as np
+
 from hw import realtime
+
+
+def _blas_threads() -> list[int]:
+    """Thread count of every OpenBLAS loaded in this process (numpy's, scipy's)."""
+    out = []
+    with open("/proc/self/maps") as f:
+        paths = sorted({ln.split()[5] for ln in f if len(ln.split()) >= 6 and "openblas" in ln.split()[5].lower()})
+    for path in paths:
+        lib = ctypes.CDLL(path)
+        for name in realtime._BLAS_SET_THREADS:
+            get = getattr(lib, name.replace("_set_", "_get_"), None)
+            if get is not None:
+                get.restype = ctypes.c_int
+                out.append(int(get()))
+                break
+    return out
+
+
+def test_a_realtime_process_runs_one_blas_thread_and_a_short_switch_interval_until_restored():
+    np.dot(np.ones((4, 4)), np.ones((4, 4)))  # numpy's OpenBLAS is loaded
+    before, switch = _blas_threads(), sys.getswitchinterval()
+    assert before and switch == 0.005
+    try:
+        got = realtime.configure_realtime(0, -1)
+        assert got["blas"] == "OpenBLAS held to one thread"
+        assert _blas_threads() == [1] * len(before)
+        assert sys.getswitchinterval() == realtime.SWITCH_INTERVAL_S == 0.0001
+    finally:
+        realtime.restore()
+    assert _blas_threads() == before and sys.getswitchinterval() == switch
 
 
 def test_pacer_keeps_the_grid_and_counts_late_cycles():
@@ -33,7 +67,10 @@ def test_sleep_until_is_absolute():
 
 
 def test_realtime_requests_never_raise_and_say_what_happened():
-    assert realtime.configure_realtime(0, -1) == {}
+    try:
+        assert set(realtime.configure_realtime(0, -1)) <= {"blas"}  # no scheduling asked: nothing else
+    finally:
+        realtime.restore()
     try:
         got = realtime.configure_realtime(5, cpu=0, lock_memory=False)
         assert got["sched_fifo"].startswith(("SCHED_FIFO priority 5", "SCHED_FIFO priority 5 not permitted",
