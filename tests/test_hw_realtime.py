@@ -35,7 +35,7 @@ def test_a_realtime_process_runs_one_blas_thread_and_a_short_switch_interval_unt
         got = realtime.configure_realtime(0, -1)
         assert got["blas"] == "OpenBLAS held to one thread"
         assert _blas_threads() == [1] * len(before)
-        assert sys.getswitchinterval() == realtime.SWITCH_INTERVAL_S == 0.0001
+        assert abs(sys.getswitchinterval() - 1e-4) < 1e-9 and realtime.SWITCH_INTERVAL_S == 1e-4  # (stored in us)
     finally:
         realtime.restore()
     assert _blas_threads() == before and sys.getswitchinterval() == switch
