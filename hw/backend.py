@@ -359,9 +359,12 @@ class CanBackend(WalkerBackend):
             self.pacer.start()
         self.boot.update(self.master.start())
         self._started = True
-        if self.pacer is not None:  # the run's timing figures start with the walk, on the same grid
+        if self.pacer is not None:  # the run's timing figures start with the walk, on a grid of its own:
+            # its first SYNC one period after the first measurement is handed over, so the first step has
+            # a whole period (on the start-up's grid it had what the last start-up cycle's wait left)
             self.pacer.lateness_s.clear()
             self.pacer.cycles = self.pacer.late_cycles = self.pacer.skipped = 0
+            self.pacer.start()
         self.frames_late = 0  # start-up answers are not late: the nodes were still coming up
         self._late_frames = []
         self._chronic.clear()

@@ -10,7 +10,7 @@
   inherit the policy on purpose: with one interpreter lock, a helper thread at
   normal priority that is preempted while holding it would stall the control
   thread (priority inversion).  :func:`demote_helpers` then puts every other
-  thread of the process one priority below the control thread, on its CPU: a
+  thread of the process below the control thread, on its CPU: a
   helper still cannot be preempted by another process while it holds the lock,
   and the control thread, woken at its deadline, preempts it.
 * The interpreter's switch interval (how long a thread that wants the lock
@@ -152,6 +152,9 @@ class Pacer:
 
 _ORIGINAL: dict[str, Any] = {}
 
+#: Thread names of the receive threads (python-can's ``Notifier``), ranked above the other helpers.
+RECEIVE_THREADS = ("Notifier for bus",)
+
 #: The interpreter's switch interval in a real-time run [s] (CPython's default is 5 ms).
 SWITCH_INTERVAL_S = 0.0001
 
@@ -275,15 +278,22 @@ def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool 
     return out
 
 
-def demote_helpers(control_thread: threading.Thread | None = None) -> int:
-    """Every other thread of this process one SCHED_FIFO priority below ``control_thread`` (default:
-    the caller), on its CPU, when :func:`configure_realtime` gave it SCHED_FIFO; returns how many.
+def demote_helpers(control_thread: threading.Thread | None = None, receive: tuple[str, ...] = RECEIVE_THREADS) -> int:
+    """Every other thread of this process below ``control_thread`` (default: the caller), on its CPU,
+    when :func:`configure_realtime` gave it SCHED_FIFO; returns how many were set.
 
-    Threads created before the real-time setup (the cycle log's writers) run at normal priority and
-    can be preempted by any process while they hold the interpreter lock, stalling the control
-    thread for a scheduler slice (a 157 ms SYNC at 1 kHz, load 5); threads created after it inherit
-    the control thread's own priority, and SCHED_FIFO threads of equal priority do not preempt each
-    other, so the control thread, woken at its deadline, waited for a helper to block.
+    The receive threads (names starting with one of ``receive``: python-can's notifiers) one
+    priority below the control thread, every other thread (the log writers) two below: each can
+    still not be preempted by another process while it holds the interpreter lock, the control
+    thread, woken at its deadline, preempts all of them, and a frame is decoded as soon as it
+    arrives, not after the log writer's chunk.
+
+    Before (issue #13): threads created before the real-time setup (the cycle log's writers) ran at
+    normal priority, and another process could preempt one holding the lock, stalling the control
+    thread for a scheduler slice; threads created after it had the control thread's own priority,
+    and SCHED_FIFO threads of equal priority do not preempt each other, so the control thread woken
+    at its deadline, or a frame's decoding, waited for the cycle log's compression of a chunk
+    (every 50 ms: 171 of 20 000 cycles with late frames at 1 kHz, each 50 cycles apart).
     """
     if "policy" not in _ORIGINAL or not hasattr(os, "sched_setscheduler"):
         return 0
@@ -293,14 +303,15 @@ def demote_helpers(control_thread: threading.Thread | None = None) -> int:
         cpus = os.sched_getaffinity(me.native_id or 0)
     except OSError:
         return 0
-    if prio <= 1:
+    if prio <= 2:
         return 0
     done = 0
     for t in threading.enumerate():
         if t is me or not t.native_id:
             continue
+        p = prio - 1 if t.name.startswith(receive) else prio - 2
         try:
-            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(prio - 1))
+            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(p))
             if "affinity" in _ORIGINAL:
                 os.sched_setaffinity(t.native_id, cpus)
             done += 1

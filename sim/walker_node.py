@@ -52,6 +52,7 @@ genuine counter + 1 with a forged push, frames under the controller's RPDO id.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import marshal
 import math
@@ -1051,6 +1052,10 @@ def main(argv: list[str] | None = None) -> int:
         if attacks:
             node.attacker = Attacker(open_bus(spec), codec)
         node.start()
+        # the objects of the set-up (imports, the world) out of the collector's scans: a full collection over
+        # them stalled the node's SYNC answers for ~1 ms about once a second (late frames at 1 kHz, issue #13)
+        gc.collect()
+        gc.freeze()
         if args.sched_fifo > 1:  # the receive thread (SYNC answers) above the world thread and this one
             from hw.realtime import demote_helpers
 
