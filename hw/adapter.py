@@ -349,10 +349,14 @@ class Receiver(Inbox, can.Listener):
 
     def on_error(self, exc: Exception) -> None:
         """The bus raised in the notifier thread (device unplugged, bus-off on some interfaces)."""
+        self.count_error(exc)
+        time.sleep(0.001)  # a persistently failing recv must not spin the notifier thread at 100 % CPU
+
+    def count_error(self, exc: Exception) -> None:
+        """A receive error, counted for the watchdogs (``bus_error``)."""
         self.exception_count += 1
         if len(self.exceptions) < 100:
             self.exceptions.append(f"{type(exc).__name__}: {exc}")
-        time.sleep(0.001)  # a persistently failing recv must not spin the notifier thread at 100 % CPU
 
 
 class CanPort:
@@ -406,6 +410,41 @@ class CanPort:
         if self.log is not None:
             listeners.append(self.log)
         self.notifier = can.Notifier(self.bus, listeners, timeout=poll_s)
+
+    def stop_notifier(self) -> None:
+        """Stop the notifier thread; :meth:`pump` receives in the caller's thread from then on."""
+        if self.notifier is not None:
+            self.notifier.stop(timeout=2.0)
+            self.notifier = None
+
+    def pump(self, until_s: float, done: Callable[[], bool] | None = None) -> None:
+        """Receive and dispatch frames in the calling thread until ``until_s`` (``time.monotonic``) or ``done()``.
+
+        What the notifier thread does (every listener sees every frame on arrival; receive errors
+        are counted), in the control thread of a real-time walk: no second thread contends for the
+        interpreter lock while the control thread waits for its frames or its deadline (issue #13).
+        """
+        listeners: list[can.Listener] = [self.receiver, *self._extra]
+        if self.log is not None:
+            listeners.append(self.log)
+        bus = self.bus
+        while done is None or not done():
+            left = until_s - time.monotonic()
+            try:
+                msg = bus.recv(left if left > 0.0 else 0.0)
+            except Exception as e:  # as in the notifier: counted, the watchdogs decide
+                self.receiver.count_error(e)
+                if left <= 0.0:
+                    return
+                time.sleep(min(left, 0.001))  # a failing bus must not spin the control thread
+                continue
+            if msg is None:  # the time is up (or, at 0, nothing is waiting)
+                return
+            for listener in listeners:
+                try:
+                    listener.on_message_received(msg)
+                except Exception as e:
+                    self.receiver.count_error(e)
 
     def add_listener(self, listener: can.Listener) -> None:
         """Another listener on this port's notifier (the ``canopen`` network)."""

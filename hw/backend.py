@@ -207,6 +207,7 @@ class CanBackend(WalkerBackend):
         self._mount = (math.cos(c.ft_mount_yaw_rad), math.sin(c.ft_mount_yaw_rad))
         self._closed = False
         self._started = False
+        self._pump = False  # a real-time walk receives in the control thread (CanPort.pump), not the notifier
         self._resets = 0
         self._syncs = 0
         self._init_run()
@@ -264,6 +265,8 @@ class CanBackend(WalkerBackend):
         as soon as one arrives, whenever it arrives (:meth:`_chronic_now`).
         """
         self._late_now = False
+        if self._pump and not math.isnan(self.pacer.next_deadline_s):  # type: ignore[union-attr]
+            self.port.pump(self.pacer.next_deadline_s)  # type: ignore[union-attr]  # frames on arrival until the deadline
         if self.pacer is not None:
             self._late_now = self.pacer.wait() > self.c.late_after_s
         expected = [n for n in self.required if not self._chronic_now(n)]
@@ -285,6 +288,9 @@ class CanBackend(WalkerBackend):
             if sent is not None:
                 self.receiver.withdraw(set(expected) - sent)
                 timeout_s = max(timeout_s, SIM_DELIVERY_TIMEOUT_S)  # what it sent is already on the bus
+        if self._pump and expected:
+            self.port.pump(time.monotonic() + timeout_s, self.receiver.complete)
+            timeout_s = 0.0
         missing = self.receiver.wait(timeout_s) if expected else set()
         if (missing or not expected) and self.pacer is None:
             # nothing (or not everything) answers: keep at most one SYNC per period so a node that is still booting,
@@ -348,6 +354,9 @@ class CanBackend(WalkerBackend):
         """
         if self._closed:
             raise HardwareError("the CAN backend is closed")
+        if self._pump:  # a second start: the master's SDO client needs the notifier again
+            self._pump = False
+            self.port.start()
         if self._resets and self.node is not None:
             self.node.reset()
         self._resets += 1
@@ -364,6 +373,10 @@ class CanBackend(WalkerBackend):
             # a whole period (on the start-up's grid it had what the last start-up cycle's wait left)
             self.pacer.lateness_s.clear()
             self.pacer.cycles = self.pacer.late_cycles = self.pacer.skipped = 0
+            # the walk receives in the control thread: no notifier thread contends for the interpreter lock
+            # (start-up's SDO client and the exit's confirmations keep the notifier: close() restarts it)
+            self.port.stop_notifier()
+            self._pump = True
             self.pacer.start()
         self.frames_late = 0  # start-up answers are not late: the nodes were still coming up
         self._late_frames = []
@@ -476,6 +489,13 @@ class CanBackend(WalkerBackend):
             return
         self._closed = True
         with _sigint_deferred():
+            if self._pump:  # the stop sequence waits on the notifier (NMT stop confirmations)
+                self._pump = False
+                try:
+                    self.port.start()
+                    demote_helpers()
+                except Exception as e:
+                    logger.warning("CAN receive thread not restarted for the stop: %s", e)
             try:
                 if self._started or self.master.nmt_sent:  # also after a failed start: some drives may be enabled
                     self.master.stop()

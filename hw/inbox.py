@@ -289,6 +289,10 @@ class Inbox:
             if not self._pending:
                 self._event.set()
 
+    def complete(self) -> bool:
+        """Every frame :meth:`expect` armed for has arrived (or was withdrawn)."""
+        return not self._pending
+
     def wait(self, timeout_s: float) -> set[str]:
         """Wait until every expected frame has arrived or ``timeout_s`` passed; the names still missing."""
         self._event.wait(timeout_s)
