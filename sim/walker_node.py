@@ -785,7 +785,10 @@ class SimNodeProcess:
         if b'"ready"' in line:
             self._ready = True
             return
-        code = self.proc.poll()
+        try:  # its stdout closed: it is ending (its exit code may take a moment to be seen)
+            code = self.proc.wait(timeout=5.0) if not line else self.proc.poll()
+        except subprocess.TimeoutExpired:
+            code = None
         self.stop(timeout_s=0.5)
         raise HardwareError(
             "the simulated walker process "
