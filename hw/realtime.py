@@ -155,6 +155,9 @@ _ORIGINAL: dict[str, Any] = {}
 #: Thread names of the receive threads (python-can's ``Notifier``), ranked above the other helpers.
 RECEIVE_THREADS = ("Notifier for bus",)
 
+#: Nice value of the helper threads (log writers) of a SCHED_FIFO process (:func:`demote_helpers`).
+HELPER_NICE = -20
+
 #: The interpreter's switch interval in a real-time run [s] (CPython's default is 5 ms).
 SWITCH_INTERVAL_S = 0.0001
 
@@ -282,11 +285,17 @@ def demote_helpers(control_thread: threading.Thread | None = None, receive: tupl
     """Every other thread of this process below ``control_thread`` (default: the caller), on its CPU,
     when :func:`configure_realtime` gave it SCHED_FIFO; returns how many were set.
 
-    The receive threads (names starting with one of ``receive``: python-can's notifiers) one
-    priority below the control thread, every other thread (the log writers) two below: each can
-    still not be preempted by another process while it holds the interpreter lock, the control
-    thread, woken at its deadline, preempts all of them, and a frame is decoded as soon as it
-    arrives, not after the log writer's chunk.
+    The receive threads (names starting with one of ``receive``: python-can's notifiers, which run
+    at start-up and for the stop sequence) one SCHED_FIFO priority below the control thread; every
+    other thread (the log writers) at normal scheduling with nice :data:`HELPER_NICE`: the control
+    thread, woken at its deadline, preempts them all, and a log writer that holds the interpreter
+    lock is the next to run on that CPU when the control thread waits for the lock (its weight is
+    ~90 times a nice-0 process's), so it drops the lock within a switch interval.  The writers do
+    not count against the kernel's real-time budget (``sched_rt_runtime_us``: 95 % of each second
+    per CPU): at 1 kHz on this machine the control thread alone takes 60-77 % of its CPU, and with
+    the writers at SCHED_FIFO too the CPU's real-time threads were throttled for 50 ms once a
+    second (stale measurements, a latched stop; a SCHED_FIFO 90 probe on that CPU saw the same
+    50 ms stalls).
 
     Before (issue #13): threads created before the real-time setup (the cycle log's writers) ran at
     normal priority, and another process could preempt one holding the lock, stalling the control
@@ -309,9 +318,15 @@ def demote_helpers(control_thread: threading.Thread | None = None, receive: tupl
     for t in threading.enumerate():
         if t is me or not t.native_id:
             continue
-        p = prio - 1 if t.name.startswith(receive) else prio - 2
         try:
-            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(p))
+            if t.name.startswith(receive):
+                os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(prio - 1))
+            else:
+                os.sched_setscheduler(t.native_id, os.SCHED_OTHER, os.sched_param(0))
+                try:
+                    os.setpriority(os.PRIO_PROCESS, t.native_id, HELPER_NICE)
+                except OSError:  # not permitted: the nice value stays
+                    pass
             if "affinity" in _ORIGINAL:
                 os.sched_setaffinity(t.native_id, cpus)
             done += 1
