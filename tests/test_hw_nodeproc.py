@@ -18,7 +18,7 @@ import can
 import numpy as np
 import pytest
 
-from hw.adapter import Codec, FastVirtualBus, SocketPairBus
+from hw.adapter import FastVirtualBus, SocketPairBus
 from hw.bus import open_bus, resolve_bus
 from hw.connect import make_can_backend
 from sim import walker_node
@@ -28,7 +28,6 @@ from walker_qp.config import CanConfig, WalkerConfig, merge
 from walker_qp.controller import Controller, make_solver
 from walker_qp.cyclelog import read_cycles
 from walker_qp.errors import HardwareError
-from walker_qp.loop import run_loop
 
 #: Real-time run at 200 Hz; no QP deadline (machine load must not decide a fallback here).
 CFG = merge(WalkerConfig(), {"qp": {"solve_deadline_us": 1e6}})
