@@ -580,6 +580,10 @@ class SocketPairBus(can.BusABC):
     simulated walker put the walker in a process of its own on such a pair (issue #13): the
     controller still sees a python-can bus, the code path of real hardware.
 
+    A peer that closed its end (its process ended or died) makes every receive raise
+    :class:`can.CanOperationError` (a receive error: the watchdogs stop the walker); a send
+    the socket cannot take now raises it too (counted by :class:`CanPort` as a transmit error).
+
     Parameters
     ----------
     channel
@@ -587,10 +591,6 @@ class SocketPairBus(can.BusABC):
         socketpair:FD``), when ``sock`` is not given.
     sock
         An open socket end (:meth:`pair`); the bus owns it and closes it on :meth:`shutdown`.
-
-    A peer that closed its end (its process ended or died) makes every receive raise
-    :class:`can.CanOperationError` (a receive error: the watchdogs stop the walker); a send
-    the socket cannot take now raises it too (counted by :class:`CanPort` as a transmit error).
     """
 
     def __init__(self, channel: Any = None, sock: socket.socket | None = None, **kwargs: Any) -> None:

@@ -680,6 +680,10 @@ class SimNodeProcess:
     after every SYNC it answers (for the cycle log and the fall metrics, as the in-process node's
     :meth:`SimCanNode.truth`) and ``reset`` the other way; closing it ends the child.
 
+    The child ends when the control channel closes (:meth:`stop`, or this process dies: the kernel
+    closes its ends), and its bus end then reads end-of-file on this side: a receive error, which
+    the watchdogs turn into a safe stop if the walk is still on.
+
     Parameters
     ----------
     peer
@@ -689,10 +693,6 @@ class SimNodeProcess:
         As :class:`SimCanNode`.
     fifo_priority, cpu
         Real-time settings for the child (``SCHED_FIFO`` priority, CPU; 0 / -1: none).
-
-    The child ends when the control channel closes (:meth:`stop`, or this process dies: the kernel
-    closes its ends), and its bus end then reads end-of-file on this side: a receive error, which
-    the watchdogs turn into a safe stop if the walk is still on.
     """
 
     mode = "free"
