@@ -406,9 +406,11 @@ class CanPort:
 
     def start(self, poll_s: float = 0.02) -> None:
         """Start receiving (python-can Notifier thread)."""
-        listeners: list[can.Listener] = [self.receiver, *self._extra]
+        listeners: list[Any] = [self.receiver, *self._extra]
         if self.log is not None:
-            listeners.append(self.log)
+            # its method, not the log: the notifier's stop() stops its listeners, and the notifier is stopped
+            # for a real-time walk (stop_notifier) while the log goes on; close() stops the log itself
+            listeners.append(self.log.on_message_received)
         self.notifier = can.Notifier(self.bus, listeners, timeout=poll_s)
 
     def stop_notifier(self) -> None:

@@ -8,6 +8,7 @@ autouse ``no_can_leaks`` fixture checks processes too).
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -154,6 +155,16 @@ def test_a_realtime_run_puts_the_simulated_walker_in_its_own_process(tmp_path: P
     xs = [t["walker_pose"][0] for t in truth]
     assert xs[-1] - xs[0] > 0.02  # and it is the walk: the walker moved forward in the child's world (5 cm in 1 s)
     assert max(abs(float(v)) for r in recs for v in r["wheel_cmd_mps"]) <= CFG.limits.wheel_speed_max_mps + 1e-9
+
+
+def test_a_realtime_run_logs_every_frame_of_the_walk(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    log = tmp_path / "w.can.log"
+    argv = ["--realtime", "--duration", "0.5", "--no-progress", "--json", "--log", str(tmp_path / "w.mcap")]
+    assert run_mod.main([*argv, "--can-log", str(log)]) == 0
+    s = json.loads(capsys.readouterr().out)
+    frames = list(can.LogReader(str(log)))  # the walk's frames too (the notifier stopped for it stopped the log)
+    assert s["can_log_frames_lost"] == 0 and len(frames) == s["frames_sent"] + s["frames_received"]
+    assert sum(1 for f in frames if f.arbitration_id == 0x080) >= s["cycles"]  # a SYNC per cycle
 
 
 def test_the_in_process_node_stays_for_simulated_time_runs(tmp_path: Path):
