@@ -9,7 +9,20 @@
 * Threads started afterwards (receive notifier, traffic log, simulated node)
   inherit the policy on purpose: with one interpreter lock, a helper thread at
   normal priority that is preempted while holding it would stall the control
-  thread (priority inversion).
+  thread (priority inversion).  :func:`demote_helpers` then puts every other
+  thread of the process below the control thread, on its CPU: a
+  helper still cannot be preempted by another process while it holds the lock,
+  and the control thread, woken at its deadline, preempts it.
+* The interpreter's switch interval (how long a thread that wants the lock
+  waits before it asks the holder to drop it; 5 ms by default) is set to
+  :data:`SWITCH_INTERVAL_S` for a real-time run: a SCHED_FIFO control thread
+  otherwise waits up to 5 ms for a helper thread's lock (issue #13).
+
+* OpenBLAS (numpy's and scipy's) is held to one thread in a real-time process
+  (:func:`single_thread_blas`), and warmed up before memory is locked: its worker
+  threads, created at normal priority, made the SCHED_FIFO control thread spin
+  until they ran (a first controller step of 28-165 ms, where one thread takes
+  0.6 ms), and its first buffer, allocated after ``mlockall``, cost 12 ms.
 
 The garbage collector is kept out of the loop by the loop itself
 (``walker_qp.loop.run_loop`` disables it and collects between cycles).
@@ -22,6 +35,7 @@ import ctypes.util
 import math
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -138,6 +152,68 @@ class Pacer:
 
 _ORIGINAL: dict[str, Any] = {}
 
+#: Thread names of the receive threads (python-can's ``Notifier``), ranked above the other helpers.
+RECEIVE_THREADS = ("Notifier for bus",)
+
+#: Nice value of the helper threads (log writers) of a SCHED_FIFO process (:func:`demote_helpers`).
+HELPER_NICE = -20
+
+#: The interpreter's switch interval in a real-time run [s] (CPython's default is 5 ms).
+SWITCH_INTERVAL_S = 0.0001
+
+
+#: Names under which the OpenBLAS builds numpy and scipy ship export ``openblas_set_num_threads``.
+_BLAS_SET_THREADS = (
+    "openblas_set_num_threads",
+    "openblas_set_num_threads64_",
+    "scipy_openblas_set_num_threads",
+    "scipy_openblas_set_num_threads64_",
+)
+
+
+_BLAS_BEFORE: dict[str, tuple[Any, int]] = {}
+
+
+def single_thread_blas() -> int:
+    """Hold every OpenBLAS loaded in this process to one thread; returns how many libraries were set.
+
+    The control step's products are of 3x3 to 10x10 matrices: a second BLAS thread cannot make
+    them faster, and in a real-time process it is a thread at normal priority the SCHED_FIFO
+    control thread waits for.  What ``threadpoolctl`` does, for the one library family numpy and
+    scipy ship (found in ``/proc/self/maps``).
+    """
+    done = 0
+    seen: set[str] = set()
+    try:
+        with open("/proc/self/maps") as f:
+            paths = [ln.split()[5] for ln in f if len(ln.split()) >= 6]
+    except OSError:
+        return 0
+    for path in paths:
+        if "openblas" not in path.lower() or path in seen:
+            continue
+        seen.add(path)
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SET_THREADS:
+            fn = getattr(lib, name, None)
+            if fn is None:
+                continue
+            fn.argtypes = [ctypes.c_int]
+            fn.restype = None
+            get = getattr(lib, name.replace("_set_", "_get_"), None)
+            if get is not None:
+                get.restype = ctypes.c_int
+                _BLAS_BEFORE.setdefault(path, (fn, int(get())))
+            fn(1)
+            done += 1
+            break
+    # warm-up: the first product allocates BLAS's buffer; before mlockall that is a plain allocation
+    np.dot(np.ones((10, 3)), np.ones((3, 10)))
+    return done
+
 
 def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool = True) -> dict[str, str]:
     """Ask for real-time scheduling for the calling thread (and the threads it starts).
@@ -158,6 +234,10 @@ def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool 
         or a sentence saying why not and how to permit it.  Never raises.
     """
     out: dict[str, str] = {}
+    _ORIGINAL.setdefault("switch", sys.getswitchinterval())
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    if single_thread_blas():
+        out["blas"] = "OpenBLAS held to one thread"
     linux = sys.platform.startswith("linux") and hasattr(os, "sched_setscheduler")
     if fifo_priority > 0:
         if not linux:
@@ -201,6 +281,60 @@ def configure_realtime(fifo_priority: int = 0, cpu: int = -1, lock_memory: bool 
     return out
 
 
+def demote_helpers(control_thread: threading.Thread | None = None, receive: tuple[str, ...] = RECEIVE_THREADS) -> int:
+    """Every other thread of this process below ``control_thread`` (default: the caller), on its CPU,
+    when :func:`configure_realtime` gave it SCHED_FIFO; returns how many were set.
+
+    The receive threads (names starting with one of ``receive``: python-can's notifiers, which run
+    at start-up and for the stop sequence) one SCHED_FIFO priority below the control thread; every
+    other thread (the log writers) at normal scheduling with nice :data:`HELPER_NICE`: the control
+    thread, woken at its deadline, preempts them all, and a log writer that holds the interpreter
+    lock is the next to run on that CPU when the control thread waits for the lock (its weight is
+    ~90 times a nice-0 process's), so it drops the lock within a switch interval.  The writers do
+    not count against the kernel's real-time budget (``sched_rt_runtime_us``: 95 % of each second
+    per CPU): at 1 kHz on this machine the control thread alone takes 60-77 % of its CPU, and with
+    the writers at SCHED_FIFO too the CPU's real-time threads were throttled for 50 ms once a
+    second (stale measurements, a latched stop; a SCHED_FIFO 90 probe on that CPU saw the same
+    50 ms stalls).
+
+    Before (issue #13): threads created before the real-time setup (the cycle log's writers) ran at
+    normal priority, and another process could preempt one holding the lock, stalling the control
+    thread for a scheduler slice; threads created after it had the control thread's own priority,
+    and SCHED_FIFO threads of equal priority do not preempt each other, so the control thread woken
+    at its deadline, or a frame's decoding, waited for the cycle log's compression of a chunk
+    (every 50 ms: 171 of 20 000 cycles with late frames at 1 kHz, each 50 cycles apart).
+    """
+    if "policy" not in _ORIGINAL or not hasattr(os, "sched_setscheduler"):
+        return 0
+    me = control_thread or threading.current_thread()
+    try:
+        prio = os.sched_getparam(me.native_id or 0).sched_priority
+        cpus = os.sched_getaffinity(me.native_id or 0)
+    except OSError:
+        return 0
+    if prio <= 2:
+        return 0
+    done = 0
+    for t in threading.enumerate():
+        if t is me or not t.native_id:
+            continue
+        try:
+            if t.name.startswith(receive):
+                os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(prio - 1))
+            else:
+                os.sched_setscheduler(t.native_id, os.SCHED_OTHER, os.sched_param(0))
+                try:
+                    os.setpriority(os.PRIO_PROCESS, t.native_id, HELPER_NICE)
+                except OSError:  # not permitted: the nice value stays
+                    pass
+            if "affinity" in _ORIGINAL:
+                os.sched_setaffinity(t.native_id, cpus)
+            done += 1
+        except OSError:  # a thread that just ended
+            pass
+    return done
+
+
 def _undo() -> None:
     try:
         if "policy" in _ORIGINAL:
@@ -215,6 +349,11 @@ def _undo() -> None:
 def restore() -> None:
     """Undo :func:`configure_realtime` for the calling thread (end of a run; tests)."""
     _undo()
+    if "switch" in _ORIGINAL:
+        sys.setswitchinterval(_ORIGINAL["switch"])
+    for fn, n in _BLAS_BEFORE.values():
+        fn(n)
+    _BLAS_BEFORE.clear()
     if _ORIGINAL.pop("mlock", False) and _LIBC is not None:
         _LIBC.munlockall()
     _ORIGINAL.clear()
