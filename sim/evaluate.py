@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--trigger",
         default="all",
-        choices=("all", "stride_comb", "xcom", "sgc", "safety_zone", "none"),
+        choices=("all", "stride_comb", "xcom", "sgc", "safety_zone", "none", "learned"),
         help="trigger to evaluate (default: all three side by side)",
     )
     p.add_argument(

@@ -343,8 +343,8 @@ class TriggerConfig:
     kind: str = param(
         "stride_comb",
         "-",
-        "which trigger arms the tunnel: stride_comb (default: caught more validation falls than sgc with fewer false triggers, docs/fall-prevention.md); sgc = the thesis section 7.4 exactly",
-        choices=("stride_comb", "xcom", "sgc", "safety_zone", "none"),
+        "which trigger arms the tunnel: stride_comb (default: caught more validation falls than sgc with fewer false triggers, docs/fall-prevention.md); sgc = the thesis section 7.4 exactly; learned = a classifier fitted on the tuning population (walker_qp/learned.py)",
+        choices=("stride_comb", "xcom", "sgc", "safety_zone", "none", "learned"),
     )
     sgc_delta_m2_s2: float = param(0.01, "m^2/s^2", "delta of eq 7.23", lo=0.0, hi=10.0, lo_open=True)
     sgc_step_time_s: float = param(0.55, "s", "EMA time constant = step time (section 7.4)", lo=0.05, hi=10.0)

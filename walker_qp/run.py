@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", help="QP backend (default: config qp.solver)")
     p.add_argument(
         "--trigger",
-        choices=("stride_comb", "xcom", "sgc", "safety_zone", "none"),
+        choices=("stride_comb", "xcom", "sgc", "safety_zone", "none", "learned"),
         help="fall trigger (default: config)",
     )
     p.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")

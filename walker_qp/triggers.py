@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from walker_qp.config import TriggerConfig
+from walker_qp.learned import LearnedTrigger
 from walker_qp.stride_comb import StrideCombTrigger
 from walker_qp.xcom import XcomTrigger
 
@@ -305,7 +306,7 @@ class NoTrigger:
         return False
 
 
-Trigger = StrideCombTrigger | XcomTrigger | StableGaitCriterion | SafetyZone | NoTrigger
+Trigger = StrideCombTrigger | LearnedTrigger | XcomTrigger | StableGaitCriterion | SafetyZone | NoTrigger
 
 
 def make_trigger(cfg: TriggerConfig, dt_s: float | None = None) -> Trigger:
@@ -315,6 +316,8 @@ def make_trigger(cfg: TriggerConfig, dt_s: float | None = None) -> Trigger:
         return XcomTrigger(cfg, dt_s)
     if cfg.kind == "stride_comb":
         return StrideCombTrigger(cfg, dt_s)
+    if cfg.kind == "learned":
+        return LearnedTrigger(cfg, dt_s)
     kinds: dict[str, type[StableGaitCriterion] | type[SafetyZone] | type[NoTrigger]] = {
         "sgc": StableGaitCriterion,
         "safety_zone": SafetyZone,

@@ -1,0 +1,481 @@
+"""Fit the learned fall detector on the TUNING population: ``python -m sim.train_detector``.
+
+``trigger.kind = "learned"`` (:mod:`walker_qp.learned`).  Steps, each in one function:
+
+1. :func:`record` -- every trial of the tuning population (``sim.subjects.TUNING_SEEDS``;
+   validation seeds are refused) is run closed loop with the tunnel off (``trigger.kind =
+   "none"``: until a first trigger the loop is the same with any trigger) and the
+   controller's own trigger inputs of every cycle are recorded (cached as ``.npz``).
+2. :func:`replay` -- the recordings are fed to :class:`walker_qp.learned.GridFeatures`,
+   the run-time feature code itself, so training and run time see the same features.
+3. :func:`labels` -- a grid sample is a *fall* (1) from the onset to ``onset + --label-s``
+   (and before the patient fell), *walking* (0) before the onset and in every no-fall
+   session; later samples are left out.  Only samples the trigger judges (warmed up) count.
+4. :func:`fit_model` -- a gradient-boosted ensemble of shallow trees (scikit-learn, in this
+   script only; or ``--model logistic``), the scene mirrored left-right as augmentation.
+5. :func:`choose_decision` -- the threshold and the persistence (grid samples) are chosen on
+   *out-of-fold* scores (leave one tuning seed out) so that the false triggers over the
+   tuning walking stay within ``--budget-per-hour``, maximising the tuning falls detected.
+6. The model is refitted on every tuning seed and written as JSON with its provenance
+   (seeds, rates, features, fit date, the out-of-fold tuning figures): figures from the
+   tuning set, not results.  Validation is ``python -m sim.evaluate --trigger learned``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.backend import InMemoryBackend
+from sim.scenario import Scenario
+from sim.trials import trial_config
+from walker_qp.config import TriggerConfig
+from walker_qp.controller import Controller, make_solver
+from walker_qp.learned import FEATURES, LATERAL_ODD, SCHEMA, GridFeatures, TreeEnsemble
+from walker_qp.triggers import TriggerInputs
+
+#: Columns of a recording's ``inputs``.
+COLUMNS = ("t", "reading_x", "reading_y", "walker_x", "walker_y", "heading", "u_fwd", "u_lat", "u_yaw")
+#: Two detections closer than this are one event (a trigger holds the walker for longer) [s].
+EVENT_GAP_S = 2.0
+
+
+def record(job: tuple[Scenario, float]) -> dict[str, Any]:
+    """One trial closed loop with the tunnel off; the trigger inputs of every cycle (:data:`COLUMNS`).
+
+    A NaN reading is the controller's own (the force invalid).  ``walking``: the patient's path
+    moves this cycle (the evaluator's exposure for a false-trigger rate).
+    """
+    sc, rate = job
+    cfg = trial_config(sc, {"trigger": {"kind": "none"}, "control": {"rate_hz": rate}})
+    ctl = Controller(cfg, make_solver(cfg))
+    rows: list[tuple[float, ...]] = []
+    inner = ctl.trigger.update
+
+    def tap(inp: Any) -> bool:
+        r, w, u = inp.torso_reading_m, inp.walker_position_m, inp.walker_velocity_mps
+        rows.append((inp.t_s, float(r[0]), float(r[1]), float(w[0]), float(w[1]), float(inp.walker_heading_rad), *u))
+        return inner(inp)
+
+    ctl.trigger.update = tap  # type: ignore[method-assign]
+    backend = InMemoryBackend(cfg, sc)
+    meas = backend.reset()
+    walking = []
+    for _ in range(round(sc.total_duration_s / cfg.dt_s)):
+        meas = backend.step(ctl.step(meas))
+        walking.append(bool(backend.world.patient.state.walking))
+    st = backend.world.patient.state
+    return {
+        "name": sc.name,
+        "onset": math.nan if sc.fall is None else float(sc.fall.onset_s),
+        "direction": "" if sc.fall is None else str(sc.fall.direction),
+        "fell_at": float(st.outcome_time_s) if st.outcome == "fell" else math.nan,
+        "dt_s": float(cfg.dt_s),
+        "inputs": np.array(rows),
+        "walking": np.array(walking),
+    }
+
+
+def record_population(
+    seed: int, n_falls: int, nofall_min: float, rate_hz: float, jobs: int, cache: Path | None
+) -> list[dict[str, Any]]:
+    """The recordings of one tuning seed (read from ``cache`` when there, else run and stored)."""
+    from sim.subjects import TUNING_SEEDS, generate_population
+
+    if seed not in TUNING_SEEDS:
+        raise ValueError(f"seed {seed} is not a tuning seed {TUNING_SEEDS}: never train on validation seeds")
+    path = None if cache is None else cache / f"rec_{seed}_{n_falls}_{nofall_min:g}_{rate_hz:g}.npz"
+    if path is not None and path.exists():
+        return _load(path)
+    falls, sessions = generate_population(n_falls, seed, nofall_min)
+    work = [(sc, rate_hz) for sc in falls + sessions]
+    if jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(jobs) as ex:
+            recs = list(ex.map(record, work, chunksize=1))
+    else:
+        recs = [record(j) for j in work]
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _save(path, recs)
+    return recs
+
+
+def _save(path: Path, recs: list[dict[str, Any]]) -> None:
+    arrays: dict[str, Any] = {}
+    meta = []
+    for i, r in enumerate(recs):
+        arrays[f"inputs_{i}"] = r["inputs"]
+        arrays[f"walking_{i}"] = r["walking"]
+        meta.append({k: r[k] for k in ("name", "onset", "direction", "fell_at", "dt_s")})
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez_compressed(path, **arrays)
+
+
+def _load(path: Path) -> list[dict[str, Any]]:
+    with np.load(path) as z:
+        meta = json.loads(str(z["meta"]))
+        return [{**m, "inputs": z[f"inputs_{i}"], "walking": z[f"walking_{i}"]} for i, m in enumerate(meta)]
+
+
+_Z2 = np.zeros(2)
+
+
+def recorded_inputs(row: np.ndarray, dt_s: float) -> TriggerInputs:
+    """One recorded cycle as the trigger sees it (the raw reading, the odometry, the commanded twist)."""
+    return TriggerInputs(
+        float(row[0]),
+        dt_s,
+        _Z2,
+        _Z2,
+        _Z2,
+        0.0,
+        0.0,
+        (float(row[6]), float(row[7]), float(row[8])),
+        torso_reading_m=row[1:3],
+        walker_heading_rad=float(row[5]),
+        walker_position_m=row[3:5],
+    )
+
+
+@dataclass
+class Replay:
+    """The grid samples of one recording: time, feature rows, warm (judged) flag, walking flag."""
+
+    t: np.ndarray
+    x: np.ndarray
+    warm: np.ndarray
+    walking: np.ndarray
+
+
+def replay(rec: dict[str, Any], cfg: TriggerConfig | None = None) -> Replay:
+    """Feed a recording through :class:`GridFeatures` (the run-time code); one row per grid sample."""
+    feats = GridFeatures(cfg or TriggerConfig())
+    t, xs, warm, walk = [], [], [], []
+    for row, walking in zip(rec["inputs"], rec["walking"], strict=True):
+        if feats.update(recorded_inputs(row, rec["dt_s"])):
+            t.append(feats.t_s)
+            xs.append(feats.x.copy())
+            warm.append(feats.warm)
+            walk.append(bool(walking))
+    return Replay(np.array(t), np.array(xs).reshape(-1, len(FEATURES)), np.array(warm), np.array(walk))
+
+
+def labels(rec: dict[str, Any], rep: Replay, label_s: float) -> np.ndarray:
+    """Per grid sample: 1 a fall (onset to onset + ``label_s``, before the patient fell), 0 walking before
+    the onset or in a no-fall session, -1 left out (later, or not judged)."""
+    y = np.full(rep.t.shape, -1, dtype=np.int64)
+    onset = rec["onset"]
+    if math.isnan(onset):
+        y[:] = 0
+    else:
+        end = onset + label_s
+        if not math.isnan(rec["fell_at"]):
+            end = min(end, rec["fell_at"])
+        y[rep.t < onset] = 0
+        y[(rep.t >= onset) & (rep.t < end)] = 1
+    y[~rep.warm] = -1
+    return y
+
+
+def mirror(x: np.ndarray) -> np.ndarray:
+    """The same rows with the scene mirrored left-right (the lateral features' signs flipped)."""
+    m = x.copy()
+    for name in LATERAL_ODD:
+        m[:, FEATURES.index(name)] *= -1.0
+    return m
+
+
+def training_set(
+    recs: list[dict[str, Any]], reps: list[Replay], label_s: float, neg_every: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows, labels and weights: every fall sample, every ``neg_every``-th walking sample (weight
+    ``neg_every``), each also mirrored; the falls weighted to a tenth of the walking's total weight."""
+    xs, ys, ws = [], [], []
+    for r, rep in zip(recs, reps, strict=True):
+        y = labels(r, rep, label_s)
+        pos = np.flatnonzero(y == 1)
+        neg = np.flatnonzero(y == 0)[::neg_every]
+        xs += [rep.x[pos], rep.x[neg]]
+        ys += [np.ones(pos.size), np.zeros(neg.size)]
+        ws += [np.ones(pos.size), np.full(neg.size, float(neg_every))]
+    x, y, w = np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
+    x, y, w = np.concatenate([x, mirror(x)]), np.concatenate([y, y]), np.concatenate([w, w])
+    pos = y == 1
+    if pos.any():
+        w[pos] *= 0.1 * w[~pos].sum() / w[pos].sum()
+    return x, y, w
+
+
+def fit_model(x: np.ndarray, y: np.ndarray, w: np.ndarray, kind: str, params: dict[str, Any]) -> dict[str, Any]:
+    """Fit with scikit-learn (this script only) and export to the JSON form :class:`TreeEnsemble` reads."""
+    if kind == "logistic":
+        from sklearn.linear_model import LogisticRegression
+
+        mean, scale = x.mean(axis=0), x.std(axis=0)
+        scale[scale <= 0.0] = 1.0
+        lr = LogisticRegression(C=params.get("C", 1.0), max_iter=2000)
+        lr.fit((x - mean) / scale, y, sample_weight=w)
+        return {
+            "kind": "logistic",
+            "mean": mean.tolist(),
+            "scale": scale.tolist(),
+            "coef": lr.coef_[0].tolist(),
+            "intercept": float(lr.intercept_[0]),
+        }
+    from sklearn.ensemble import GradientBoostingClassifier
+
+    clf = GradientBoostingClassifier(
+        n_estimators=params["n_estimators"],
+        max_depth=params["max_depth"],
+        learning_rate=params["learning_rate"],
+        subsample=params["subsample"],
+        min_samples_leaf=params["min_samples_leaf"],
+        random_state=0,
+    )
+    clf.fit(x, y, sample_weight=w)
+    trees = []
+    for est in clf.estimators_[:, 0]:
+        t = est.tree_
+        trees.append(
+            {
+                "depth": int(t.max_depth),
+                "feature": [int(f) if c >= 0 else -1 for f, c in zip(t.feature, t.children_left, strict=True)],
+                "threshold": [float(v) for v in t.threshold],
+                "left": [max(int(c), 0) for c in t.children_left],
+                "right": [max(int(c), 0) for c in t.children_right],
+                "value": [float(v) for v in t.value[:, 0, 0]],
+            }
+        )
+    probe = x[:1]
+    base = float(clf.decision_function(probe)[0]) - params["learning_rate"] * sum(
+        float(e.predict(probe.astype(np.float32))[0]) for e in clf.estimators_[:, 0]
+    )
+    model = {"kind": "gbt", "learning_rate": params["learning_rate"], "base": base, "trees": trees}
+    # the export must compute scikit-learn's own scores
+    check = _with_decision(model, 0.0, 1)
+    sub = x[:: max(1, x.shape[0] // 5000)]
+    err = float(np.max(np.abs(TreeEnsemble(check).scores(sub) - clf.decision_function(sub))))
+    if err > 1e-9:
+        raise RuntimeError(f"the exported trees differ from scikit-learn's by {err}")
+    return model
+
+
+def _with_decision(model: dict[str, Any], threshold: float, persist: int) -> dict[str, Any]:
+    return {
+        "schema": SCHEMA,
+        "features": list(FEATURES),
+        "threshold": threshold,
+        "persist": persist,
+        "provenance": {"seeds": ["check"]},
+        **model,
+    }
+
+
+def runmin(s: np.ndarray, k: int) -> np.ndarray:
+    """The minimum of the last ``k`` samples (fewer at the start): over a threshold for ``k`` samples."""
+    out = s.copy()
+    for j in range(1, k):
+        out[j:] = np.minimum(out[j:], s[:-j])
+        out[:j] = -np.inf
+    return out
+
+
+def events(t: np.ndarray, over: np.ndarray) -> list[float]:
+    """Times of the rising edges of ``over``, merged within :data:`EVENT_GAP_S`."""
+    edge = np.flatnonzero(over & ~np.concatenate(([False], over[:-1])))
+    out: list[float] = []
+    for k in edge:
+        if not out or t[k] - out[-1] > EVENT_GAP_S:
+            out.append(float(t[k]))
+    return out
+
+
+def figures(
+    recs: list[dict[str, Any]], reps: list[Replay], scores: list[np.ndarray], threshold: float, persist: int
+) -> dict[str, Any]:
+    """False triggers per hour of walking, falls detected (by direction), latency: offline, one decision."""
+    hours = sum(float(r["walking"][: _onset_index(r)].sum()) * r["dt_s"] for r in recs) / 3600.0
+    false, lat, det, n = 0, [], {}, {}  # type: tuple[int, list[float], dict[str, int], dict[str, int]]
+    for r, rep, s in zip(recs, reps, scores, strict=True):
+        ok = np.where(rep.warm & np.isfinite(s), s, -np.inf)
+        ev = events(rep.t, runmin(ok, persist) > threshold)
+        onset = r["onset"]
+        if math.isnan(onset):
+            false += len(ev)
+            continue
+        false += sum(1 for e in ev if e < onset)
+        d = r["direction"]
+        n[d] = n.get(d, 0) + 1
+        fell = r["fell_at"]
+        # the first event at or after the onset (a trigger held since before the onset is a false one)
+        hit = [e for e in ev if e >= onset and (math.isnan(fell) or e <= fell)]
+        if hit:
+            det[d] = det.get(d, 0) + 1
+            lat.append(hit[0] - onset)
+    falls = sum(n.values())
+    return {
+        "walking_h": round(hours, 3),
+        "false_triggers": false,
+        "false_triggers_per_hour": round(false / hours, 2) if hours else None,
+        "falls": falls,
+        "detected": len(lat),
+        "sensitivity": round(len(lat) / falls, 3) if falls else None,
+        "detected_by_direction": {d: f"{det.get(d, 0)}/{n[d]}" for d in sorted(n)},
+        "latency_s_p50": round(float(np.percentile(lat, 50)), 3) if lat else None,
+        "latency_s_p95": round(float(np.percentile(lat, 95)), 3) if lat else None,
+    }
+
+
+def _onset_index(rec: dict[str, Any]) -> int:
+    if math.isnan(rec["onset"]):
+        return len(rec["walking"])
+    return int(np.searchsorted(rec["inputs"][:, 0], rec["onset"]))
+
+
+def choose_decision(
+    recs: list[dict[str, Any]],
+    reps: list[Replay],
+    scores: list[np.ndarray],
+    budget_per_hour: float,
+    persists: tuple[int, ...],
+) -> tuple[float, int, dict[str, Any]]:
+    """The (threshold, persistence) that detects the most tuning falls with at most ``budget_per_hour``
+    false triggers per hour of tuning walking (ties: the lower latency p95)."""
+    allv = np.concatenate([s[np.isfinite(s)] for s in scores])
+    grid = np.unique(np.quantile(allv, np.linspace(0.90, 1.0, 401)))
+    best: tuple[float, int, dict[str, Any]] | None = None
+    for k in persists:
+        lo, hi = 0, grid.size - 1  # false triggers fall as the threshold rises: bisect the budget
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if figures(recs, reps, scores, float(grid[mid]), k)["false_triggers_per_hour"] <= budget_per_hour:
+                hi = mid
+            else:
+                lo = mid + 1
+        th = float(grid[lo])
+        fig = figures(recs, reps, scores, th, k)
+        if fig["false_triggers_per_hour"] > budget_per_hour:
+            continue
+        key = (fig["detected"], -(fig["latency_s_p95"] or math.inf))
+        if best is None or key > (best[2]["detected"], -(best[2]["latency_s_p95"] or math.inf)):
+            best = (th, k, fig)
+    if best is None:
+        raise RuntimeError("no threshold meets the budget")
+    return best
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sim.subjects import TUNING_SEEDS
+
+    p = argparse.ArgumentParser(prog="python -m sim.train_detector", description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, nargs="*", default=list(TUNING_SEEDS), help="tuning seeds (>= 2)")
+    p.add_argument("--population", type=int, default=100, help="fall trials per tuning seed")
+    p.add_argument("--nofall-min", type=float, default=30.0, help="minutes of no-fall walking per tuning seed")
+    p.add_argument("--rate-hz", type=float, default=100.0, help="control rate of the recordings (the noisiest)")
+    p.add_argument("--label-s", type=float, default=0.3, help="a fall sample: onset to onset + this [s]")
+    p.add_argument("--neg-every", type=int, default=3, help="keep every n-th walking sample (weight n)")
+    p.add_argument("--model", choices=("gbt", "logistic"), default="gbt")
+    p.add_argument("--trees", type=int, default=150)
+    p.add_argument("--depth", type=int, default=3)
+    p.add_argument("--budget-per-hour", type=float, default=1.0, help="false triggers per hour of tuning walking")
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--cache", type=Path, default=None, help="directory for the recordings (.npz)")
+    p.add_argument("--out", type=Path, default=None, help="write the model JSON here")
+    args = p.parse_args(argv)
+    bad = sorted(set(args.seeds) - set(TUNING_SEEDS))
+    if bad:
+        print(f"refusing seeds {bad}: only the tuning seeds {list(TUNING_SEEDS)} may be trained on", file=sys.stderr)
+        return 2
+    if len(args.seeds) < 2:
+        print("need at least two tuning seeds (the decision is chosen out of fold)", file=sys.stderr)
+        return 2
+    cfg = TriggerConfig()
+    by_seed = {
+        s: record_population(s, args.population, args.nofall_min, args.rate_hz, args.jobs, args.cache)
+        for s in args.seeds
+    }
+    reps = {s: [replay(r, cfg) for r in recs] for s, recs in by_seed.items()}
+    params = {
+        "n_estimators": args.trees,
+        "max_depth": args.depth,
+        "learning_rate": 0.1,
+        "subsample": 0.5,
+        "min_samples_leaf": 50,
+        "C": 1.0,
+    }
+    # out of fold: each seed scored by a model fitted on the others
+    oof: dict[int, list[np.ndarray]] = {}
+    for s in args.seeds:
+        rest = [q for q in args.seeds if q != s]
+        x, y, w = training_set(
+            [r for q in rest for r in by_seed[q]], [r for q in rest for r in reps[q]], args.label_s, args.neg_every
+        )
+        ens = TreeEnsemble(_with_decision(fit_model(x, y, w, args.model, params), 0.0, 1))
+        oof[s] = [ens.scores(rep.x) for rep in reps[s]]
+    all_recs = [r for s in args.seeds for r in by_seed[s]]
+    all_reps = [r for s in args.seeds for r in reps[s]]
+    all_oof = [sc for s in args.seeds for sc in oof[s]]
+    th, persist, fig = choose_decision(all_recs, all_reps, all_oof, args.budget_per_hour, (1, 2, 3, 5, 8, 12))
+    per_seed = {str(s): figures(by_seed[s], reps[s], oof[s], th, persist) for s in args.seeds}
+    x, y, w = training_set(all_recs, all_reps, args.label_s, args.neg_every)
+    model = fit_model(x, y, w, args.model, params)
+    final = TreeEnsemble(_with_decision(model, th, persist))
+    in_sample = figures(all_recs, all_reps, [final.scores(r.x) for r in all_reps], th, persist)
+    out = {
+        "schema": SCHEMA,
+        "features": list(FEATURES),
+        "threshold": th,
+        "persist": persist,
+        **model,
+        "provenance": {
+            "seeds": args.seeds,
+            "rate_hz": args.rate_hz,
+            "fall_trials_per_seed": args.population,
+            "nofall_min_per_seed": args.nofall_min,
+            "label": f"fall: onset to onset + {args.label_s} s (before the patient fell); walking: before the onset "
+            "and every no-fall session; judged grid samples only; mirrored left-right",
+            "neg_every": args.neg_every,
+            "params": {k: v for k, v in params.items() if (k == "C") == (args.model == "logistic")},
+            "decision": f"threshold and persist chosen on leave-one-seed-out scores for <= {args.budget_per_hour} "
+            "false triggers per hour of tuning walking, most tuning falls detected",
+            "fit_date_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "commit": _git_commit(),
+            "training_samples": int(x.shape[0]),
+            "tuning_out_of_fold": fig,
+            "tuning_out_of_fold_per_seed": per_seed,
+            "tuning_in_sample": in_sample,
+        },
+    }
+    text = json.dumps(out, indent=None, separators=(",", ":"))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n", encoding="utf-8")
+    print(
+        json.dumps(
+            {"threshold": th, "persist": persist, "out_of_fold": fig, "per_seed": per_seed, "in_sample": in_sample},
+            indent=1,
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,333 @@
+"""The learned fall trigger (walker_qp/learned.py, ``trigger.kind = "learned"``, issue 11) and its
+training script (sim/train_detector.py): the packaged model file, the features at run time against
+the training replay, rate independence and quietness on synthetic gait, invalid inputs.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.patient import sway_shape
+from sim.scenario import Scenario, shipped
+from sim.train_detector import events as offline_events
+from sim.train_detector import labels, main, mirror, record, replay, runmin
+from walker_qp.config import TriggerConfig, WalkerConfig
+from walker_qp.learned import (
+    FEATURES,
+    MODEL_PATH,
+    LearnedTrigger,
+    TreeEnsemble,
+    load_model,
+    validate_model,
+)
+from walker_qp.triggers import TriggerInputs, make_trigger
+
+CFG = TriggerConfig(kind="learned")
+
+
+def synthetic_gait(
+    rate_hz: float,
+    duration_s: float,
+    stride_s: float = 1.1,
+    amp_m: float = 0.05,
+    skew: float = 0.3,
+    asym: float = 0.5,
+    speed_mps: float = 0.6,
+    step_at_s: float | None = None,
+    step_mps: float = 0.0,
+    axis: int = 1,
+) -> list[TriggerInputs]:
+    """Walking along x with a skewed one-sided sway (the walker 0.2 m behind, moving with the torso's
+    mean), optionally a velocity step of the torso alone (a stumble) on ``axis`` after ``step_at_s``."""
+    dt = 1.0 / rate_hz
+    out = []
+    z2 = np.zeros(2)
+    for k in range(1, round(duration_s * rate_hz) + 1):
+        t = k * dt
+        ramp = 1.0 - math.exp(-t / 0.6)
+        x = speed_mps * (t - 0.6 * ramp) + ramp * 0.006 * math.sin(4 * math.pi * t / stride_s)
+        y = ramp * amp_m * sway_shape((t / stride_s) % 1.0, skew, asym)
+        wx = speed_mps * (t - 0.6 * ramp) - 0.2
+        p = [x, y]
+        if step_at_s is not None and t > step_at_s:
+            p[axis] += step_mps * (t - step_at_s)
+        u = speed_mps * ramp
+        out.append(
+            TriggerInputs(
+                t,
+                dt,
+                z2,
+                z2,
+                z2,
+                0.0,
+                0.0,
+                (u, 0.0, 0.0),
+                torso_reading_m=np.array(p),
+                walker_heading_rad=0.0,
+                walker_position_m=np.array([wx, 0.0]),
+            )
+        )
+    return out
+
+
+def run(trig: LearnedTrigger, inputs: list[TriggerInputs]) -> list[tuple[float, str]]:
+    fired = []
+    for inp in inputs:
+        if trig.update(inp):
+            fired.append((inp.t_s, trig.fired_axis))
+    return fired
+
+
+# -- the model file -------------------------------------------------------------------------------
+
+
+def test_the_packaged_model_loads_validates_and_states_its_provenance():
+    model = load_model()
+    assert tuple(model["features"]) == FEATURES
+    prov = model["provenance"]
+    assert prov["seeds"] and set(prov["seeds"]) <= {101, 102, 103}  # tuning seeds only
+    assert prov["fit_date_utc"] and prov["tuning_out_of_fold"]["falls"] > 0
+    assert model["persist"] >= 1 and math.isfinite(model["threshold"])
+    assert isinstance(make_trigger(CFG, 0.01), LearnedTrigger)
+    assert TriggerConfig().kind == "stride_comb"  # not the default
+
+
+@pytest.mark.parametrize(
+    "breakage, message",
+    [
+        (lambda m: m.update(schema=99), "schema"),
+        (lambda m: m.update(features=m["features"][::-1]), "features"),
+        (lambda m: m.update(kind="forest"), "kind"),
+        (lambda m: m.update(threshold=float("nan")), "threshold"),
+        (lambda m: m.update(persist=0), "persist"),
+        (lambda m: m.update(provenance={}), "provenance"),
+    ],
+)
+def test_a_broken_model_file_is_refused_naming_what_is_wrong(breakage, message):
+    model = copy.deepcopy(load_model())
+    breakage(model)
+    with pytest.raises(ValueError, match=message):
+        validate_model(model)
+
+
+def test_a_broken_tree_is_refused():
+    model = copy.deepcopy(load_model())
+    if model["kind"] != "gbt":
+        pytest.skip("the packaged model is not a tree ensemble")
+    tree = model["trees"][0]
+    tree["left"][0] = len(tree["feature"]) + 5
+    with pytest.raises(ValueError, match="child out of range"):
+        validate_model(model)
+    model = copy.deepcopy(load_model())
+    model["trees"][0]["feature"][0] = len(FEATURES)
+    with pytest.raises(ValueError, match="feature"):
+        validate_model(model)
+
+
+def _stump(threshold: float) -> dict:
+    """One tree: x[r_lat] <= threshold -> -1, else +2; base 0.5, rate 0.1."""
+    return {
+        "schema": 1,
+        "features": list(FEATURES),
+        "kind": "gbt",
+        "threshold": 0.0,
+        "persist": 2,
+        "base": 0.5,
+        "learning_rate": 0.1,
+        "provenance": {"seeds": [101]},
+        "trees": [
+            {
+                "depth": 1,
+                "feature": [FEATURES.index("r_lat"), -1, -1],
+                "threshold": [threshold, 0.0, 0.0],
+                "left": [1, 0, 0],
+                "right": [2, 0, 0],
+                "value": [0.0, -1.0, 2.0],
+            }
+        ],
+    }
+
+
+def test_the_tree_walk_computes_the_stated_score_in_float32_like_scikit_learn():
+    ens = TreeEnsemble(_stump(0.1))
+    x = np.zeros(len(FEATURES))
+    assert ens.score(x) == pytest.approx(0.5 - 0.1)
+    x[FEATURES.index("r_lat")] = 0.2
+    assert ens.score(x) == pytest.approx(0.5 + 0.2)
+    # scikit-learn compares float32(x) <= threshold: 0.1 as float32 is above the float64 0.1
+    x[FEATURES.index("r_lat")] = 0.1
+    assert float(np.float32(0.1)) > 0.1 and ens.score(x) == pytest.approx(0.7)
+    x[0] = math.nan
+    assert math.isnan(ens.score(x))  # a row that is not finite has no score (never a fall)
+
+
+# -- the features: run time == training replay ------------------------------------------------------
+
+
+def _short(name: str, duration_s: float) -> Scenario:
+    sc = shipped(name)
+    return replace(sc, duration_s=duration_s)
+
+
+def test_run_time_features_equal_the_training_replay_on_the_same_recording():
+    """The controller running the learned trigger, closed loop, computes on every grid sample the same
+    feature row as the training script's replay of the tunnel-off recording of the same trial
+    (the loop is the same until a first trigger)."""
+    sc = _short("nofall_slalom_S1", 8.0)
+    rec = record((sc, 100.0))
+    rep = replay(rec)
+    from sim.backend import InMemoryBackend
+    from sim.trials import trial_config
+    from walker_qp.controller import Controller, make_solver
+
+    cfg = trial_config(sc, {"trigger": {"kind": "learned"}, "control": {"rate_hz": 100.0}})
+    ctl = Controller(cfg, make_solver(cfg))
+    trig = ctl.trigger
+    assert isinstance(trig, LearnedTrigger)
+    rows, last = [], -1
+    backend = InMemoryBackend(cfg, sc)
+    meas = backend.reset()
+    for _ in range(round(sc.total_duration_s / cfg.dt_s)):
+        meas = backend.step(ctl.step(meas))
+        if trig.features.comb.count != last:
+            last = trig.features.comb.count
+            rows.append((trig.features.t_s, trig.features.x.copy()))
+        if ctl.stats.triggers:
+            break
+    assert len(rows) > 500
+    n = len(rows) - 1 if ctl.stats.triggers else len(rows)
+    t_run = np.array([r[0] for r in rows[:n]])
+    x_run = np.array([r[1] for r in rows[:n]])
+    np.testing.assert_array_equal(t_run, rep.t[:n])
+    np.testing.assert_allclose(x_run, rep.x[:n], rtol=0, atol=1e-12)
+    assert rep.warm.sum() > 300 and np.isfinite(rep.x).all()
+
+
+def test_labels_mark_the_fall_window_and_the_walking_before_it():
+    rep_t = np.arange(0.0, 10.0, 0.01)
+    from sim.train_detector import Replay
+
+    rep = Replay(rep_t, np.zeros((rep_t.size, len(FEATURES))), rep_t >= 1.0, np.ones(rep_t.size, bool))
+    y = labels({"onset": 5.0, "fell_at": 5.2, "walking": None}, rep, 0.3)
+    assert (y[rep_t < 1.0] == -1).all() and (y[(rep_t >= 1.0) & (rep_t < 5.0)] == 0).all()
+    assert (y[(rep_t >= 5.0) & (rep_t < 5.2)] == 1).all() and (y[rep_t >= 5.2] == -1).all()
+    y = labels({"onset": math.nan, "fell_at": math.nan}, rep, 0.3)
+    assert (y[rep_t >= 1.0] == 0).all()
+
+
+def test_mirror_flips_exactly_the_lateral_features():
+    x = np.arange(1.0, len(FEATURES) + 1.0)[None, :]
+    m = mirror(x)[0]
+    for i, name in enumerate(FEATURES):
+        assert m[i] == (-x[0, i] if name.endswith("_lat") or name == "u_yaw" else x[0, i]), name
+
+
+def test_offline_decision_rule_is_the_run_time_rule():
+    """The training script's offline decision (over the threshold ``persist`` grid samples in a row)
+    fires on the same grid sample as the run-time trigger."""
+    s = np.array([0.0, 2.0, 2.0, 0.0, 2.0, 2.0, 2.0, 0.0])
+    over = runmin(s, 3) > 1.0
+    assert over.tolist() == [False] * 6 + [True, False]
+    assert offline_events(np.arange(8) * 0.01, over) == [0.06]
+    trig = LearnedTrigger(CFG, 0.01, _stump(0.1))
+    assert trig.persist == 2
+
+
+# -- synthetic gait: quiet, rate independent, a stumble fires -------------------------------------------
+
+
+@pytest.mark.parametrize("rate", [100.0, 1000.0])
+def test_no_trigger_on_periodic_gait(rate):
+    """A minute of strongly one-sided, skewed 5 cm sway at 0.6 m/s (and a slow 0.3 m/s one): no trigger."""
+    for speed, stride in ((0.6, 1.1), (0.3, 1.6)):
+        trig = LearnedTrigger(CFG, 1.0 / rate)
+        assert run(trig, synthetic_gait(rate, 60.0, stride_s=stride, speed_mps=speed)) == []
+
+
+def test_the_same_decision_at_100_and_1000_hz_on_synthetic_gait():
+    """A stumble of the torso (0.4 m/s velocity change, sideways and forward, at several stride phases):
+    fired at both rates within one grid sample of each other, or at neither."""
+    outcomes = []
+    for axis, step in ((1, 0.4), (1, -0.4), (0, 0.4)):
+        for at in (8.0, 8.3, 8.6):
+            t = {}
+            for rate in (100.0, 1000.0):
+                fired = run(
+                    LearnedTrigger(CFG, 1.0 / rate), synthetic_gait(rate, 10.0, step_at_s=at, step_mps=step, axis=axis)
+                )
+                t[rate] = fired[0][0] if fired else None
+            outcomes.append((axis, step, at, t[100.0], t[1000.0]))
+            if t[100.0] is None or t[1000.0] is None:
+                assert t[100.0] is None and t[1000.0] is None, outcomes[-1]
+            else:
+                assert abs(t[100.0] - t[1000.0]) <= 0.01 + 1e-9, outcomes[-1]
+                assert at <= t[100.0] <= at + 0.5, outcomes[-1]
+    assert sum(o[3] is not None for o in outcomes) >= 6, outcomes  # most stumbles fire
+
+
+def test_nan_and_invalid_inputs_never_trigger_and_never_crash():
+    trig = LearnedTrigger(CFG, 0.01)
+    inputs = synthetic_gait(100.0, 20.0)
+    bad = [np.full(2, np.nan), np.array([np.inf, 0.0]), np.array([0.0, -np.inf])]
+    for k, inp in enumerate(inputs):
+        if k % 3 == 0:
+            inp = replace(inp, torso_reading_m=bad[k % len(bad)])
+        if k % 7 == 0:
+            inp = replace(inp, walker_heading_rad=math.nan)
+        if k % 11 == 0:
+            inp = replace(inp, walker_velocity_mps=(math.nan, 0.0, 0.0))
+        if k % 13 == 0:
+            inp = replace(inp, walker_position_m=None)
+        assert trig.update(inp) is False
+    # nothing valid at all: no grid sample, no decision
+    trig = LearnedTrigger(CFG, 0.01)
+    for inp in synthetic_gait(100.0, 5.0):
+        assert trig.update(replace(inp, torso_reading_m=np.full(2, np.nan))) is False
+    assert trig.features.comb.count == 0 and math.isnan(trig.score)
+    # a non-finite feature row is not a fall, and restarts the persistence
+    trig = LearnedTrigger(CFG, 0.01, _stump(-1.0))  # over its threshold on any finite row
+    feats = trig.features
+    fired = run(trig, synthetic_gait(100.0, 3.0))
+    assert fired and trig.over >= trig.persist
+    feats.x[:] = np.nan
+    feats.update = lambda inp: True
+    assert trig.update(synthetic_gait(100.0, 3.01)[-1]) is False and trig.over == 0
+
+
+def test_training_refuses_validation_seeds(capsys):
+    assert main(["--seeds", "9001", "101"]) == 2
+    assert "refusing seeds [9001]" in capsys.readouterr().err
+    assert main(["--seeds", "101"]) == 2  # the decision is chosen out of fold: two seeds at least
+
+
+def test_export_matches_scikit_learn():
+    """The JSON export scores exactly as scikit-learn (needs scikit-learn: the training extra)."""
+    pytest.importorskip("sklearn")
+    from sim.train_detector import _with_decision, fit_model
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(3000, len(FEATURES)))
+    y = (x[:, 1] + 0.5 * x[:, 4] ** 2 > 1.0).astype(float)
+    params = {"n_estimators": 20, "max_depth": 3, "learning_rate": 0.1, "subsample": 0.5, "min_samples_leaf": 20}
+    model = fit_model(x, y, np.ones(y.size), "gbt", params)  # raises if the export differs by > 1e-9
+    ens = TreeEnsemble(_with_decision(model, 0.0, 1))
+    assert ens.scores(x[:10]).shape == (10,)
+    json.dumps(model)  # serialisable
+    logit = fit_model(x, y, np.ones(y.size), "logistic", {"C": 1.0})
+    assert TreeEnsemble(_with_decision(logit, 0.0, 1)).score(x[0]) == pytest.approx(
+        logit["intercept"] + float(np.dot(logit["coef"], (x[0] - logit["mean"]) / np.array(logit["scale"])))
+    )
+
+
+def test_the_model_path_is_inside_the_package():
+    import walker_qp
+
+    assert MODEL_PATH.parent == Path(walker_qp.__file__).parent / "data"
+    assert WalkerConfig().trigger.kind == "stride_comb"

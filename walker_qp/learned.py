@@ -1,0 +1,368 @@
+"""Learned fall trigger (``trigger.kind = "learned"``, issue 11): a small classifier on the stride comb's grid.
+
+The features are physical quantities the stride comb (:mod:`walker_qp.stride_comb`) already
+computes, or the same kind of quantity, on its own 10 ms grid (``comb_grid_s``; the
+control-rate readings averaged over each interval, so every feature is the same system at
+100-1000 Hz and only the readings' noise differs), all in the walker's heading frame
+(forward, lateral):
+
+* the comb residual ``r`` [m/s] (the torso's velocity change over ``H`` minus the same
+  change one stride earlier), and ``r`` over its own recent RMS (the innovation test's
+  ratio, dimensionless);
+* the torso's velocity [m/s] and its change over ``H`` (``comb_window_s``) [m/s];
+* the reading relative to the walker, ``d = reading - p_walker = F/K + (b/K) v_walker``
+  [m] (section 5.2), and its change over ``H`` [m];
+* the walker's commanded twist (forward, lateral, ``l'`` x yaw rate) [m/s];
+* the stride period [s] and whether the comb is judging (period known, warmed up).
+
+:class:`GridFeatures` computes them; it is the one implementation, used by the run-time
+trigger and by the training script (``sim/train_detector.py`` replays recorded trigger
+inputs through it), so the features the model was fitted on are the ones it sees.
+
+The model is a gradient-boosted ensemble of shallow regression trees (or a logistic
+regression) exported to JSON (``walker_qp/data/learned_detector.json``, with its
+provenance: tuning seeds, features, fit date, tuning figures).  The run time is numpy
+only: each tree is walked to its leaf, the leaves' values summed into a log-odds
+score.  A fall is declared when the score exceeds the model file's ``threshold`` for
+``persist`` consecutive grid samples; both were chosen on the tuning population for a
+stated false-alarm budget (the model file says which).  Invalid inputs (a NaN reading:
+the force is invalid) are left out of the grid mean, as in the stride comb; a feature
+row that is not finite is never a fall and resets the persistence.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from walker_qp.config import TriggerConfig
+from walker_qp.stride_comb import StrideCombTrigger
+
+if TYPE_CHECKING:
+    from walker_qp.triggers import TriggerInputs
+
+Array = NDArray[np.float64]
+
+#: The packaged model (fitted by ``python -m sim.train_detector`` on the tuning seeds only).
+MODEL_PATH = Path(__file__).resolve().parent / "data" / "learned_detector.json"
+#: Model-file schema version this module reads.
+SCHEMA = 1
+#: Feature names, in the order of :attr:`GridFeatures.x` (units in the module docstring).
+FEATURES: tuple[str, ...] = (
+    "r_fwd",
+    "r_lat",
+    "z_fwd",
+    "z_lat",
+    "dv_fwd",
+    "dv_lat",
+    "v_fwd",
+    "v_lat",
+    "d_fwd",
+    "d_lat",
+    "dd_fwd",
+    "dd_lat",
+    "u_fwd",
+    "u_lat",
+    "u_yaw",
+    "period_s",
+    "judging",
+    "r_norm",
+)
+#: Features whose sign flips when the scene is mirrored left-right (the training's augmentation).
+LATERAL_ODD: tuple[str, ...] = ("r_lat", "z_lat", "dv_lat", "v_lat", "d_lat", "dd_lat", "u_lat", "u_yaw")
+#: RMS floor of the z ratios [m/s]: about the filtered velocity's noise at 100 Hz (0.013 m/s).
+Z_FLOOR_MPS = 0.01
+#: Thresholds handed to the inner stride comb: out of reach, it only computes (never fires).
+_OUT_OF_REACH_MPS = 10.0
+
+
+class GridFeatures:
+    """The feature row of every grid sample of the stride comb (see the module docstring).
+
+    Attributes
+    ----------
+    x
+        The newest feature row (``len(FEATURES)`` floats, in :data:`FEATURES` order).
+    t_s
+        Time of the control cycle that completed it [s] (the comb's own convention: the
+        interval's mean is taken when the first reading of the next interval arrives).
+    comb
+        The inner :class:`StrideCombTrigger` (thresholds out of reach: it never fires).
+    """
+
+    def __init__(self, cfg: TriggerConfig) -> None:
+        quiet = replace(
+            cfg,
+            comb_lateral_mps=_OUT_OF_REACH_MPS,
+            comb_forward_mps=_OUT_OF_REACH_MPS,
+            comb_backward_mps=_OUT_OF_REACH_MPS,
+        )
+        self.comb = StrideCombTrigger(quiet)
+        self.lag_h = self.comb.lag_h
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every state (the inner comb's too)."""
+        self.comb.reset()
+        self.x = np.zeros(len(FEATURES))
+        self.t_s = math.nan
+        self._bin = -1
+        self._acc = [0.0, 0.0, 0.0, 0.0, 0.0]  # d_fwd, d_lat, u_fwd, u_lat, u_yaw summed over the interval
+        self._acc_n = 0
+        self._d_hist = np.zeros((self.lag_h + 1, 2))  # d of the last lag_h + 1 grid samples (a ring)
+
+    @property
+    def warm(self) -> bool:
+        """The comb's filter and its ``H`` history have settled (``comb_warmup_s``)."""
+        c = self.comb
+        return c.count * c.grid_s >= c.cfg.comb_warmup_s and c.count > self.lag_h
+
+    def update(self, inp: TriggerInputs) -> bool:
+        """One control cycle; True when a new grid sample's feature row is in :attr:`x`."""
+        comb = self.comb
+        before = comb.count
+        comb.update(inp)
+        b = math.floor(float(inp.t_s) / comb.grid_s + 1e-9)
+        new = comb.count != before
+        if new:
+            self._row(float(inp.t_s))
+        if b != self._bin:
+            self._acc = [0.0, 0.0, 0.0, 0.0, 0.0]
+            self._acc_n = 0
+            self._bin = b
+        reading = inp.torso_reading_m if inp.torso_reading_m is not None else inp.position_m
+        heading = inp.walker_heading_rad if inp.walker_heading_rad is not None else inp.heading_rad
+        rx, ry = (float(v) for v in np.asarray(reading, dtype=float).reshape(-1)[:2])
+        walker = inp.walker_position_m
+        wx, wy = (0.0, 0.0) if walker is None else (float(v) for v in np.asarray(walker, dtype=float).reshape(-1)[:2])
+        u = [float(v) for v in inp.walker_velocity_mps]
+        vals = (rx, ry, wx, wy, float(heading), *u)
+        if all(map(math.isfinite, vals)):  # the comb's own rule: an invalid reading is no evidence
+            c, s = math.cos(heading), math.sin(heading)
+            dx, dy = rx - wx, ry - wy
+            acc = self._acc
+            acc[0] += c * dx + s * dy
+            acc[1] += -s * dx + c * dy
+            acc[2] += u[0]
+            acc[3] += u[1]
+            acc[4] += u[2]
+            self._acc_n += 1
+        return new
+
+    def _row(self, t_s: float) -> None:
+        comb, n = self.comb, self._acc_n
+        self.t_s = t_s
+        x = self.x
+        if n > 0:
+            d_fwd, d_lat, u0, u1, u2 = (a / n for a in self._acc)
+        else:  # the comb made a sample, so its interval had a valid reading; defensive only
+            d_fwd = d_lat = u0 = u1 = u2 = math.nan
+        k = comb.count - 1  # this sample's index
+        ring = self._d_hist
+        ring[k % ring.shape[0]] = (d_fwd, d_lat)
+        old = ring[(k + 1) % ring.shape[0]] if k >= self.lag_h else ring[0]
+        m = min(comb.count, comb.n_hist)
+        h = comb.hist
+        v_now = h[m - 1]
+        v_back = h[m - 1 - self.lag_h] if m > self.lag_h else h[0]
+        w = comb.var_weight
+        rms = np.sqrt(comb.res_var / w) if w > 0.0 else np.zeros(2)
+        r = comb.residual
+        x[0], x[1] = r[0], r[1]
+        x[2], x[3] = r[0] / (rms[0] + Z_FLOOR_MPS), r[1] / (rms[1] + Z_FLOOR_MPS)
+        x[4], x[5] = v_now[0] - v_back[0], v_now[1] - v_back[1]
+        x[6], x[7] = v_now[0], v_now[1]
+        x[8], x[9] = d_fwd, d_lat
+        x[10], x[11] = d_fwd - old[0], d_lat - old[1]
+        x[12], x[13], x[14] = u0, u1, u2
+        x[15] = comb.period_s
+        x[16] = 1.0 if comb.judging else 0.0
+        x[17] = math.hypot(r[0], r[1])
+
+
+class TreeEnsemble:
+    """A gradient-boosted tree ensemble (or a logistic regression) from its JSON export.
+
+    ``score(x)`` is the log-odds of "a fall in progress" for one feature row: trees are
+    walked from the root (``x[feature] <= threshold`` goes left, the comparison made in
+    float32 as scikit-learn's trees make it), and ``base + rate x sum(leaf values)`` is
+    returned.  A logistic model is ``intercept + coef . (x - mean) / scale``.
+    """
+
+    def __init__(self, model: dict[str, Any]) -> None:
+        validate_model(model)
+        self.kind = str(model["kind"])
+        self.features = tuple(model["features"])
+        if self.kind == "gbt":
+            trees = model["trees"]
+            n = max(len(t["feature"]) for t in trees)
+            self.depth = max(int(t.get("depth", n)) for t in trees)
+            shape = (len(trees), n)
+            self.feature = np.full(shape, -1, dtype=np.int64)
+            self.threshold = np.zeros(shape)
+            self.left = np.zeros(shape, dtype=np.int64)
+            self.right = np.zeros(shape, dtype=np.int64)
+            self.leaf = np.zeros(shape)
+            for i, t in enumerate(trees):
+                k = len(t["feature"])
+                self.feature[i, :k] = t["feature"]
+                self.threshold[i, :k] = t["threshold"]
+                self.left[i, :k] = t["left"]
+                self.right[i, :k] = t["right"]
+                self.leaf[i, :k] = t["value"]
+            self.rows = np.arange(len(trees))
+            self.base = float(model["base"])
+            self.rate = float(model["learning_rate"])
+        else:
+            self.mean = np.array(model["mean"], dtype=float)
+            self.scale = np.array(model["scale"], dtype=float)
+            self.coef = np.array(model["coef"], dtype=float)
+            self.intercept = float(model["intercept"])
+
+    def score(self, x: Array) -> float:
+        """Log-odds of a fall for one feature row (NaN if the row is not finite)."""
+        if not np.all(np.isfinite(x)):
+            return math.nan
+        if self.kind == "logistic":
+            return self.intercept + float(self.coef @ ((x - self.mean) / self.scale))
+        return float(self.scores(x[None, :])[0])
+
+    def scores(self, xs: Array) -> Array:
+        """Log-odds of many rows at once (rows = samples); the training script's check of the export."""
+        if self.kind == "logistic":
+            out: Array = self.intercept + ((xs - self.mean) / self.scale) @ self.coef
+            return out
+        x32 = xs.astype(np.float32).astype(np.float64)
+        n = xs.shape[0]
+        node = np.zeros((n, self.rows.size), dtype=np.int64)
+        rows = np.broadcast_to(self.rows, node.shape)
+        for _ in range(self.depth):
+            f = self.feature[rows, node]
+            leaf = f < 0
+            xv = np.take_along_axis(x32, np.where(leaf, 0, f), axis=1)
+            go_left = xv <= self.threshold[rows, node]
+            node = np.where(leaf, node, np.where(go_left, self.left[rows, node], self.right[rows, node]))
+        total: Array = self.base + self.rate * self.leaf[rows, node].sum(axis=1)
+        return total
+
+
+def validate_model(model: dict[str, Any]) -> None:
+    """Raise ``ValueError`` naming what is wrong unless ``model`` is a usable model file."""
+    try:
+        _validate(model)
+    except (TypeError, KeyError, AttributeError, IndexError) as e:  # a malformed file is refused, not a crash
+        raise ValueError(f"learned detector model: malformed ({type(e).__name__}: {e})") from e
+
+
+def _validate(model: dict[str, Any]) -> None:
+    def need(cond: bool, what: str) -> None:
+        if not cond:
+            raise ValueError(f"learned detector model: {what}")
+
+    need(isinstance(model, dict), "not a JSON object")
+    need(model.get("schema") == SCHEMA, f"schema {model.get('schema')!r}, expected {SCHEMA}")
+    need(tuple(model.get("features", ())) == FEATURES, "features differ from walker_qp.learned.FEATURES")
+    need(model.get("kind") in ("gbt", "logistic"), f"kind {model.get('kind')!r} is not gbt or logistic")
+    need(isinstance(model.get("threshold"), (int, float)) and math.isfinite(model["threshold"]), "threshold")
+    need(isinstance(model.get("persist"), int) and model["persist"] >= 1, "persist must be an integer >= 1")
+    prov = model.get("provenance", {})
+    need(isinstance(prov, dict) and bool(prov.get("seeds")), "provenance.seeds missing")
+    nf = len(FEATURES)
+    if model["kind"] == "gbt":
+        trees: list[Any] = model.get("trees") or []
+        need(isinstance(trees, list) and len(trees) > 0, "no trees")
+        for i, t in enumerate(trees):
+            k = len(t.get("feature", ()))
+            need(k > 0, f"tree {i} is empty")
+            for key in ("threshold", "left", "right", "value"):
+                need(len(t.get(key, ())) == k, f"tree {i}: {key} has not {k} entries")
+            for j in range(k):
+                f = t["feature"][j]
+                if f >= 0:
+                    need(f < nf, f"tree {i} node {j}: feature {f} out of range")
+                    need(0 < t["left"][j] < k and 0 < t["right"][j] < k, f"tree {i} node {j}: child out of range")
+                    need(math.isfinite(t["threshold"][j]), f"tree {i} node {j}: threshold not finite")
+                else:
+                    need(math.isfinite(t["value"][j]), f"tree {i} node {j}: leaf value not finite")
+        need(math.isfinite(float(model.get("base", math.nan))), "base")
+        need(math.isfinite(float(model.get("learning_rate", math.nan))), "learning_rate")
+    else:
+        for key in ("mean", "scale", "coef"):
+            v = model.get(key)
+            need(isinstance(v, list) and len(v) == nf and all(math.isfinite(a) for a in v), f"{key}")
+        need(all(a > 0 for a in model["scale"]), "scale must be positive")
+        need(math.isfinite(float(model.get("intercept", math.nan))), "intercept")
+
+
+def load_model(path: Path | str | None = None) -> dict[str, Any]:
+    """The model file (default: the packaged one), validated."""
+    text = Path(path or MODEL_PATH).read_text(encoding="utf-8")
+    model: dict[str, Any] = json.loads(text)
+    validate_model(model)
+    return model
+
+
+class LearnedTrigger:
+    """``trigger.kind = "learned"``: the model's score over its threshold for ``persist`` grid samples.
+
+    Attributes
+    ----------
+    score
+        The newest grid sample's log-odds (NaN until the first judged sample).
+    fired_axis
+        ``forward``/``backward``/``left``/``right``: the sign of the larger comb-residual ratio.
+    """
+
+    name = "learned"
+
+    def __init__(self, cfg: TriggerConfig, dt_s: float | None = None, model: dict[str, Any] | None = None) -> None:
+        self.cfg = cfg
+        self.model = model if model is not None else load_model()
+        self.ensemble = TreeEnsemble(self.model)
+        self.threshold = float(self.model["threshold"])
+        self.persist = int(self.model["persist"])
+        self.features = GridFeatures(cfg)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every state (re-arm after a release)."""
+        self.features.reset()
+        self.over = 0
+        self.score = math.nan
+        self.fired_axis = ""
+
+    @property
+    def value(self) -> float:
+        """The newest log-odds score minus the threshold (> 0: over it)."""
+        return self.score - self.threshold
+
+    def update(self, inp: TriggerInputs) -> bool:
+        """One control cycle; True when a fall is detected (decided on grid samples only)."""
+        self.fired_axis = ""
+        feats = self.features
+        if not feats.update(inp):
+            return False
+        if not feats.warm:
+            self.over = 0
+            return False
+        s = self.ensemble.score(feats.x)
+        self.score = s
+        if not s > self.threshold:  # NaN is never a fall
+            self.over = 0
+            return False
+        self.over += 1
+        if self.over < self.persist:
+            return False
+        x = feats.x
+        zf, zl = float(x[2]), float(x[3])
+        if abs(zf) >= abs(zl):
+            self.fired_axis = "forward" if zf >= 0.0 else "backward"
+        else:
+            self.fired_axis = "left" if zl >= 0.0 else "right"
+        return True
