@@ -22,6 +22,7 @@ from walker_qp.config import TriggerConfig, WalkerConfig
 from walker_qp.learned import (
     FEATURES,
     MODEL_PATH,
+    GridFeatures,
     LearnedTrigger,
     TreeEnsemble,
     load_model,
@@ -222,11 +223,32 @@ def test_labels_mark_the_fall_window_and_the_walking_before_it():
     assert (y[rep_t >= 1.0] == 0).all()
 
 
-def test_mirror_flips_exactly_the_lateral_features():
-    x = np.arange(1.0, len(FEATURES) + 1.0)[None, :]
-    m = mirror(x)[0]
-    for i, name in enumerate(FEATURES):
-        assert m[i] == (-x[0, i] if name.endswith("_lat") or name == "u_yaw" else x[0, i]), name
+def test_mirror_is_the_features_of_the_mirrored_scene():
+    """The training's left-right augmentation: the features of a gait mirrored left-right (y and the
+    heading negated, a turn to the other side) are :func:`mirror` of the features of the gait."""
+
+    def flip(inp: TriggerInputs) -> TriggerInputs:
+        r, w, u = inp.torso_reading_m, inp.walker_position_m, inp.walker_velocity_mps
+        assert r is not None and w is not None
+        return replace(
+            inp,
+            torso_reading_m=np.array([r[0], -r[1]]),
+            walker_position_m=np.array([w[0], -w[1]]),
+            walker_heading_rad=-(inp.walker_heading_rad or 0.0),
+            walker_velocity_mps=(u[0], -u[1], -u[2]),
+        )
+
+    gait = synthetic_gait(100.0, 6.0, step_at_s=5.0, step_mps=0.3)
+    turning = [replace(g, walker_heading_rad=0.05 * g.t_s, walker_velocity_mps=(0.5, 0.02, 0.03)) for g in gait]
+    a, b = GridFeatures(CFG), GridFeatures(CFG)
+    xa, xb = [], []
+    for inp in turning:
+        if a.update(inp):
+            xa.append(a.x.copy())
+        if b.update(flip(inp)):
+            xb.append(b.x.copy())
+    np.testing.assert_allclose(mirror(np.array(xa)), np.array(xb), rtol=0, atol=1e-9)
+    assert np.abs(np.array(xa)[:, list(FEATURES).index("r_lat")]).max() > 0.1  # the step is in it
 
 
 def test_offline_decision_rule_is_the_run_time_rule():

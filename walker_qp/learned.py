@@ -12,8 +12,11 @@ control-rate readings averaged over each interval, so every feature is the same 
 * the torso's velocity [m/s] and its change over ``H`` (``comb_window_s``) [m/s];
 * the reading relative to the walker, ``d = reading - p_walker = F/K + (b/K) v_walker``
   [m] (section 5.2), and its change over ``H`` [m];
-* the walker's commanded twist (forward, lateral, ``l'`` x yaw rate) [m/s];
-* the stride period [s] and whether the comb is judging (period known, warmed up).
+* the torso's velocity change over a step, :data:`LONG_WINDOW_S` [m/s] (a voluntary change is slow);
+* the walker's commanded twist (forward, lateral, ``l'`` x yaw rate) [m/s] and the change of its
+  forward and yaw parts over ``H`` [m/s];
+* the stride period [s], whether the comb is judging (period known, warmed up), the comb
+  residual's magnitude and its recent RMS per axis [m/s] (how well the gait predicts itself).
 
 :class:`GridFeatures` computes them; it is the one implementation, used by the run-time
 trigger and by the training script (``sim/train_detector.py`` replays recorded trigger
@@ -73,9 +76,28 @@ FEATURES: tuple[str, ...] = (
     "period_s",
     "judging",
     "r_norm",
+    "rms_fwd",
+    "rms_lat",
+    "dvl_fwd",
+    "dvl_lat",
+    "du_fwd",
+    "du_yaw",
 )
 #: Features whose sign flips when the scene is mirrored left-right (the training's augmentation).
-LATERAL_ODD: tuple[str, ...] = ("r_lat", "z_lat", "dv_lat", "v_lat", "d_lat", "dd_lat", "u_lat", "u_yaw")
+LATERAL_ODD: tuple[str, ...] = (
+    "r_lat",
+    "z_lat",
+    "dv_lat",
+    "v_lat",
+    "d_lat",
+    "dd_lat",
+    "u_lat",
+    "u_yaw",
+    "dvl_lat",
+    "du_yaw",
+)
+#: The longer window of ``dvl`` (the torso's velocity change over a step) [s].
+LONG_WINDOW_S = 0.5
 #: RMS floor of the z ratios [m/s]: about the filtered velocity's noise at 100 Hz (0.013 m/s).
 Z_FLOOR_MPS = 0.01
 #: Thresholds handed to the inner stride comb: out of reach, it only computes (never fires).
@@ -105,6 +127,7 @@ class GridFeatures:
         )
         self.comb = StrideCombTrigger(quiet)
         self.lag_h = self.comb.lag_h
+        self.lag_long = max(1, round(LONG_WINDOW_S / self.comb.grid_s))
         self.reset()
 
     def reset(self) -> None:
@@ -115,7 +138,7 @@ class GridFeatures:
         self._bin = -1
         self._acc = [0.0, 0.0, 0.0, 0.0, 0.0]  # d_fwd, d_lat, u_fwd, u_lat, u_yaw summed over the interval
         self._acc_n = 0
-        self._d_hist = np.zeros((self.lag_h + 1, 2))  # d of the last lag_h + 1 grid samples (a ring)
+        self._d_hist = np.zeros((self.lag_h + 1, 4))  # d, u_fwd, u_yaw of the last lag_h + 1 samples (a ring)
 
     @property
     def warm(self) -> bool:
@@ -165,12 +188,13 @@ class GridFeatures:
             d_fwd = d_lat = u0 = u1 = u2 = math.nan
         k = comb.count - 1  # this sample's index
         ring = self._d_hist
-        ring[k % ring.shape[0]] = (d_fwd, d_lat)
+        ring[k % ring.shape[0]] = (d_fwd, d_lat, u0, u2)
         old = ring[(k + 1) % ring.shape[0]] if k >= self.lag_h else ring[0]
         m = min(comb.count, comb.n_hist)
         h = comb.hist
         v_now = h[m - 1]
         v_back = h[m - 1 - self.lag_h] if m > self.lag_h else h[0]
+        v_long = h[m - 1 - self.lag_long] if m > self.lag_long else h[0]
         w = comb.var_weight
         rms = np.sqrt(comb.res_var / w) if w > 0.0 else np.zeros(2)
         r = comb.residual
@@ -184,6 +208,9 @@ class GridFeatures:
         x[15] = comb.period_s
         x[16] = 1.0 if comb.judging else 0.0
         x[17] = math.hypot(r[0], r[1])
+        x[18], x[19] = rms[0], rms[1]
+        x[20], x[21] = v_now[0] - v_long[0], v_now[1] - v_long[1]
+        x[22], x[23] = u0 - old[2], u2 - old[3]
 
 
 class TreeEnsemble:
