@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import hashlib
 import json
 import math
 import subprocess
@@ -47,6 +48,10 @@ from walker_qp.triggers import TriggerInputs
 COLUMNS = ("t", "reading_x", "reading_y", "walker_x", "walker_y", "heading", "u_fwd", "u_lat", "u_yaw")
 #: Two detections closer than this are one event (a trigger holds the walker for longer) [s].
 EVENT_GAP_S = 2.0
+#: Persistences tried [grid samples].
+PERSISTS = (1, 2, 3, 5, 8, 12, 16, 20)
+#: False-alarm budgets whose out-of-fold trade-off is reported beside the chosen one [per hour].
+TRADEOFF_BUDGETS = (1.0, 5.0, 10.0, 30.0, 80.0)
 
 
 def record(job: tuple[Scenario, float]) -> dict[str, Any]:
@@ -171,6 +176,36 @@ def replay(rec: dict[str, Any], cfg: TriggerConfig | None = None) -> Replay:
     return Replay(np.array(t), np.array(xs).reshape(-1, len(FEATURES)), np.array(warm), np.array(walk))
 
 
+def replay_all(recs: list[dict[str, Any]], jobs: int = 1) -> list[Replay]:
+    """:func:`replay` of every recording (``jobs`` > 1: in parallel processes), the default trigger config."""
+    if jobs <= 1:
+        return [replay(r) for r in recs]
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(jobs) as ex:
+        return list(ex.map(replay, recs, chunksize=4))
+
+
+def cached_replays(
+    recs: list[dict[str, Any]], jobs: int, cache: Path | None, key: tuple[int, int, float, float]
+) -> list[Replay]:
+    """:func:`replay_all`, kept in ``cache`` beside the recordings (keyed by the feature list too)."""
+    if cache is None:
+        return replay_all(recs, jobs)
+    tag = hashlib.sha256(json.dumps(FEATURES).encode()).hexdigest()[:8]
+    path = cache / f"rep_{key[0]}_{key[1]}_{key[2]:g}_{key[3]:g}_{tag}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            n = int(z["n"])
+            return [Replay(z[f"t_{i}"], z[f"x_{i}"], z[f"warm_{i}"], z[f"walk_{i}"]) for i in range(n)]
+    reps = replay_all(recs, jobs)
+    arrays: dict[str, Any] = {"n": np.array(len(reps))}
+    for i, r in enumerate(reps):
+        arrays.update({f"t_{i}": r.t, f"x_{i}": r.x, f"warm_{i}": r.warm, f"walk_{i}": r.walking})
+    np.savez(path, **arrays)
+    return reps
+
+
 def labels(rec: dict[str, Any], rep: Replay, label_s: float) -> np.ndarray:
     """Per grid sample: 1 a fall (onset to onset + ``label_s``, before the patient fell), 0 walking before
     the onset or in a no-fall session, -1 left out (later, or not judged)."""
@@ -233,35 +268,33 @@ def fit_model(x: np.ndarray, y: np.ndarray, w: np.ndarray, kind: str, params: di
             "coef": lr.coef_[0].tolist(),
             "intercept": float(lr.intercept_[0]),
         }
-    from sklearn.ensemble import GradientBoostingClassifier
+    from sklearn.ensemble import HistGradientBoostingClassifier
 
-    clf = GradientBoostingClassifier(
-        n_estimators=params["n_estimators"],
+    clf = HistGradientBoostingClassifier(
+        max_iter=params["n_estimators"],
         max_depth=params["max_depth"],
         learning_rate=params["learning_rate"],
-        subsample=params["subsample"],
         min_samples_leaf=params["min_samples_leaf"],
+        l2_regularization=params.get("l2_regularization", 1.0),
+        early_stopping=False,
         random_state=0,
     )
     clf.fit(x, y, sample_weight=w)
     trees = []
-    for est in clf.estimators_[:, 0]:
-        t = est.tree_
+    for (pred,) in clf._predictors:  # one tree per iteration (binary); leaf values already shrunk
+        nd = pred.nodes
         trees.append(
             {
-                "depth": int(t.max_depth),
-                "feature": [int(f) if c >= 0 else -1 for f, c in zip(t.feature, t.children_left, strict=True)],
-                "threshold": [float(v) for v in t.threshold],
-                "left": [max(int(c), 0) for c in t.children_left],
-                "right": [max(int(c), 0) for c in t.children_right],
-                "value": [float(v) for v in t.value[:, 0, 0]],
+                "depth": int(nd["depth"].max()),
+                "feature": [-1 if leaf else int(f) for f, leaf in zip(nd["feature_idx"], nd["is_leaf"], strict=True)],
+                "threshold": [float(v) for v in nd["num_threshold"]],
+                "left": [int(c) for c in nd["left"]],
+                "right": [int(c) for c in nd["right"]],
+                "value": [float(v) for v in nd["value"]],
             }
         )
-    probe = x[:1]
-    base = float(clf.decision_function(probe)[0]) - params["learning_rate"] * sum(
-        float(e.predict(probe.astype(np.float32))[0]) for e in clf.estimators_[:, 0]
-    )
-    model = {"kind": "gbt", "learning_rate": params["learning_rate"], "base": base, "trees": trees}
+    base = float(np.ravel(clf._baseline_prediction)[0])
+    model = {"kind": "gbt", "compare": "float64", "learning_rate": 1.0, "base": base, "trees": trees}
     # the export must compute scikit-learn's own scores
     check = _with_decision(model, 0.0, 1)
     sub = x[:: max(1, x.shape[0] // 5000)]
@@ -388,13 +421,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim.train_detector", description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, nargs="*", default=list(TUNING_SEEDS), help="tuning seeds (>= 2)")
     p.add_argument("--population", type=int, default=100, help="fall trials per tuning seed")
-    p.add_argument("--nofall-min", type=float, default=30.0, help="minutes of no-fall walking per tuning seed")
+    p.add_argument("--nofall-min", type=float, default=60.0, help="minutes of no-fall walking per tuning seed")
     p.add_argument("--rate-hz", type=float, default=100.0, help="control rate of the recordings (the noisiest)")
     p.add_argument("--label-s", type=float, default=0.3, help="a fall sample: onset to onset + this [s]")
-    p.add_argument("--neg-every", type=int, default=3, help="keep every n-th walking sample (weight n)")
+    p.add_argument("--neg-every", type=int, default=10, help="keep every n-th walking sample (weight n)")
     p.add_argument("--model", choices=("gbt", "logistic"), default="gbt")
-    p.add_argument("--trees", type=int, default=150)
-    p.add_argument("--depth", type=int, default=3)
+    p.add_argument("--trees", type=int, default=200, help="boosting iterations (one tree each)")
+    p.add_argument("--depth", type=int, default=4, help="largest tree depth")
     p.add_argument("--budget-per-hour", type=float, default=1.0, help="false triggers per hour of tuning walking")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--cache", type=Path, default=None, help="directory for the recordings (.npz)")
@@ -407,18 +440,20 @@ def main(argv: list[str] | None = None) -> int:
     if len(args.seeds) < 2:
         print("need at least two tuning seeds (the decision is chosen out of fold)", file=sys.stderr)
         return 2
-    cfg = TriggerConfig()
     by_seed = {
         s: record_population(s, args.population, args.nofall_min, args.rate_hz, args.jobs, args.cache)
         for s in args.seeds
     }
-    reps = {s: [replay(r, cfg) for r in recs] for s, recs in by_seed.items()}
+    reps = {
+        s: cached_replays(recs, args.jobs, args.cache, (s, args.population, args.nofall_min, args.rate_hz))
+        for s, recs in by_seed.items()
+    }
     params = {
         "n_estimators": args.trees,
         "max_depth": args.depth,
         "learning_rate": 0.1,
-        "subsample": 0.5,
         "min_samples_leaf": 50,
+        "l2_regularization": 1.0,
         "C": 1.0,
     }
     # out of fold: each seed scored by a model fitted on the others
@@ -433,8 +468,15 @@ def main(argv: list[str] | None = None) -> int:
     all_recs = [r for s in args.seeds for r in by_seed[s]]
     all_reps = [r for s in args.seeds for r in reps[s]]
     all_oof = [sc for s in args.seeds for sc in oof[s]]
-    th, persist, fig = choose_decision(all_recs, all_reps, all_oof, args.budget_per_hour, (1, 2, 3, 5, 8, 12))
+    th, persist, fig = choose_decision(all_recs, all_reps, all_oof, args.budget_per_hour, PERSISTS)
     per_seed = {str(s): figures(by_seed[s], reps[s], oof[s], th, persist) for s in args.seeds}
+    tradeoff = []  # what a looser budget would buy (out of fold, tuning)
+    for budget in sorted({*TRADEOFF_BUDGETS, args.budget_per_hour}):
+        try:
+            b_th, b_k, b_fig = choose_decision(all_recs, all_reps, all_oof, budget, PERSISTS)
+        except RuntimeError:
+            continue
+        tradeoff.append({"budget_per_hour": budget, "threshold": round(b_th, 4), "persist": b_k, **b_fig})
     x, y, w = training_set(all_recs, all_reps, args.label_s, args.neg_every)
     model = fit_model(x, y, w, args.model, params)
     final = TreeEnsemble(_with_decision(model, th, persist))
@@ -462,6 +504,7 @@ def main(argv: list[str] | None = None) -> int:
             "tuning_out_of_fold": fig,
             "tuning_out_of_fold_per_seed": per_seed,
             "tuning_in_sample": in_sample,
+            "tuning_out_of_fold_tradeoff": tradeoff,
         },
     }
     text = json.dumps(out, indent=None, separators=(",", ":"))
@@ -470,7 +513,14 @@ def main(argv: list[str] | None = None) -> int:
         args.out.write_text(text + "\n", encoding="utf-8")
     print(
         json.dumps(
-            {"threshold": th, "persist": persist, "out_of_fold": fig, "per_seed": per_seed, "in_sample": in_sample},
+            {
+                "threshold": th,
+                "persist": persist,
+                "out_of_fold": fig,
+                "per_seed": per_seed,
+                "in_sample": in_sample,
+                "tradeoff": tradeoff,
+            },
             indent=1,
         )
     )

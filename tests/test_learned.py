@@ -169,6 +169,30 @@ def test_the_tree_walk_computes_the_stated_score_in_float32_like_scikit_learn():
     assert math.isnan(ens.score(x))  # a row that is not finite has no score (never a fall)
 
 
+def test_the_control_loop_walk_equals_the_batched_walk_of_the_training_script():
+    """:meth:`TreeEnsemble.score` (one row, the control loop) and :meth:`TreeEnsemble.scores` (many rows,
+    the training script's replay and its check against scikit-learn) give the same numbers."""
+    rng = np.random.default_rng(3)
+    model = _stump(0.1)
+    model["trees"] = [
+        {
+            "depth": 3,
+            "feature": [int(f) for f in rng.integers(len(FEATURES), size=7)] + [-1] * 8,
+            "threshold": rng.normal(size=15).tolist(),
+            "left": [2 * j + 1 for j in range(7)] + [0] * 8,
+            "right": [2 * j + 2 for j in range(7)] + [0] * 8,
+            "value": rng.normal(size=15).tolist(),
+        }
+        for _ in range(30)
+    ]
+    xs = rng.normal(size=(200, len(FEATURES)))
+    for compare in ("float32", "float64"):
+        ens = TreeEnsemble({**model, "compare": compare})
+        one = np.array([ens.score(x) for x in xs])
+        np.testing.assert_array_equal(one, ens.scores(xs))
+        assert np.ptp(one) > 1.0  # the rows reach different leaves
+
+
 # -- the features: run time == training replay ------------------------------------------------------
 
 
@@ -192,7 +216,7 @@ def test_run_time_features_equal_the_training_replay_on_the_same_recording():
     ctl = Controller(cfg, make_solver(cfg))
     trig = ctl.trigger
     assert isinstance(trig, LearnedTrigger)
-    rows, last = [], -1
+    rows, last = [], 0
     backend = InMemoryBackend(cfg, sc)
     meas = backend.reset()
     for _ in range(round(sc.total_duration_s / cfg.dt_s)):
@@ -337,7 +361,7 @@ def test_export_matches_scikit_learn():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(3000, len(FEATURES)))
     y = (x[:, 1] + 0.5 * x[:, 4] ** 2 > 1.0).astype(float)
-    params = {"n_estimators": 20, "max_depth": 3, "learning_rate": 0.1, "subsample": 0.5, "min_samples_leaf": 20}
+    params = {"n_estimators": 20, "max_depth": 3, "learning_rate": 0.1, "min_samples_leaf": 20}
     model = fit_model(x, y, np.ones(y.size), "gbt", params)  # raises if the export differs by > 1e-9
     ens = TreeEnsemble(_with_decision(model, 0.0, 1))
     assert ens.scores(x[:10]).shape == (10,)

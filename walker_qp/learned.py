@@ -217,8 +217,9 @@ class TreeEnsemble:
     """A gradient-boosted tree ensemble (or a logistic regression) from its JSON export.
 
     ``score(x)`` is the log-odds of "a fall in progress" for one feature row: trees are
-    walked from the root (``x[feature] <= threshold`` goes left, the comparison made in
-    float32 as scikit-learn's trees make it), and ``base + rate x sum(leaf values)`` is
+    walked from the root (``x[feature] <= threshold`` goes left; with ``compare =
+    "float32"`` the row is rounded to float32 first, as scikit-learn's classic trees do,
+    its histogram trees compare in float64), and ``base + rate x sum(leaf values)`` is
     returned.  A logistic model is ``intercept + coef . (x - mean) / scale``.
     """
 
@@ -244,8 +245,17 @@ class TreeEnsemble:
                 self.right[i, :k] = t["right"]
                 self.leaf[i, :k] = t["value"]
             self.rows = np.arange(len(trees))
+            # flat copies for the one-row walk of the control loop: node ids as offsets into the raveled arrays
+            off = (self.rows * n)[:, None]
+            self._root = (self.rows * n).astype(np.int64)
+            self._feat = self.feature.ravel().copy()
+            self._thr = self.threshold.ravel().copy()
+            self._left = (self.left + off).ravel()
+            self._right = (self.right + off).ravel()
+            self._leaf = self.leaf.ravel().copy()
             self.base = float(model["base"])
             self.rate = float(model["learning_rate"])
+            self.float32 = model.get("compare", "float32") == "float32"
         else:
             self.mean = np.array(model["mean"], dtype=float)
             self.scale = np.array(model["scale"], dtype=float)
@@ -258,14 +268,22 @@ class TreeEnsemble:
             return math.nan
         if self.kind == "logistic":
             return self.intercept + float(self.coef @ ((x - self.mean) / self.scale))
-        return float(self.scores(x[None, :])[0])
+        xe = np.empty(x.size + 1)  # a leaf's feature -1 reads the padding
+        xe[:-1] = x.astype(np.float32) if self.float32 else x
+        xe[-1] = 0.0
+        node = self._root
+        for _ in range(self.depth):
+            f = self._feat[node]
+            nxt = np.where(xe[f] <= self._thr[node], self._left[node], self._right[node])
+            node = np.where(f < 0, node, nxt)
+        return self.base + self.rate * float(self._leaf[node].sum())
 
     def scores(self, xs: Array) -> Array:
         """Log-odds of many rows at once (rows = samples); the training script's check of the export."""
         if self.kind == "logistic":
             out: Array = self.intercept + ((xs - self.mean) / self.scale) @ self.coef
             return out
-        x32 = xs.astype(np.float32).astype(np.float64)
+        x32 = xs.astype(np.float32).astype(np.float64) if self.float32 else xs
         n = xs.shape[0]
         node = np.zeros((n, self.rows.size), dtype=np.int64)
         rows = np.broadcast_to(self.rows, node.shape)
@@ -296,6 +314,7 @@ def _validate(model: dict[str, Any]) -> None:
     need(model.get("schema") == SCHEMA, f"schema {model.get('schema')!r}, expected {SCHEMA}")
     need(tuple(model.get("features", ())) == FEATURES, "features differ from walker_qp.learned.FEATURES")
     need(model.get("kind") in ("gbt", "logistic"), f"kind {model.get('kind')!r} is not gbt or logistic")
+    need(model.get("compare", "float32") in ("float32", "float64"), "compare must be float32 or float64")
     need(isinstance(model.get("threshold"), (int, float)) and math.isfinite(model["threshold"]), "threshold")
     need(isinstance(model.get("persist"), int) and model["persist"] >= 1, "persist must be an integer >= 1")
     prov = model.get("provenance", {})
