@@ -1,0 +1,394 @@
+"""The learned fall trigger (walker_qp/learned.py, ``trigger.kind = "learned"``, issue 11) and its
+training script (sim/train_detector.py): the packaged model file, the features at run time against
+the training replay, rate independence and quietness on synthetic gait, invalid inputs.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.patient import sway_shape
+from sim.scenario import Scenario, shipped
+from sim.train_detector import events as offline_events
+from sim.train_detector import labels, main, mirror, record, replay, runmin
+from walker_qp.config import TriggerConfig, WalkerConfig
+from walker_qp.learned import (
+    FEATURES,
+    MODEL_PATH,
+    GridFeatures,
+    LearnedTrigger,
+    TreeEnsemble,
+    load_model,
+    validate_model,
+)
+from walker_qp.triggers import TriggerInputs, make_trigger
+
+CFG = TriggerConfig(kind="learned")
+
+
+def synthetic_gait(
+    rate_hz: float,
+    duration_s: float,
+    stride_s: float = 1.1,
+    amp_m: float = 0.05,
+    skew: float = 0.3,
+    asym: float = 0.5,
+    speed_mps: float = 0.6,
+    step_at_s: float | None = None,
+    step_mps: float = 0.0,
+    axis: int = 1,
+) -> list[TriggerInputs]:
+    """Walking along x with a skewed one-sided sway (the walker 0.2 m behind, moving with the torso's
+    mean), optionally a velocity step of the torso alone (a stumble) on ``axis`` after ``step_at_s``."""
+    dt = 1.0 / rate_hz
+    out = []
+    z2 = np.zeros(2)
+    for k in range(1, round(duration_s * rate_hz) + 1):
+        t = k * dt
+        ramp = 1.0 - math.exp(-t / 0.6)
+        x = speed_mps * (t - 0.6 * ramp) + ramp * 0.006 * math.sin(4 * math.pi * t / stride_s)
+        y = ramp * amp_m * sway_shape((t / stride_s) % 1.0, skew, asym)
+        wx = speed_mps * (t - 0.6 * ramp) - 0.2
+        p = [x, y]
+        if step_at_s is not None and t > step_at_s:
+            p[axis] += step_mps * (t - step_at_s)
+        u = speed_mps * ramp
+        out.append(
+            TriggerInputs(
+                t,
+                dt,
+                z2,
+                z2,
+                z2,
+                0.0,
+                0.0,
+                (u, 0.0, 0.0),
+                torso_reading_m=np.array(p),
+                walker_heading_rad=0.0,
+                walker_position_m=np.array([wx, 0.0]),
+            )
+        )
+    return out
+
+
+def run(trig: LearnedTrigger, inputs: list[TriggerInputs]) -> list[tuple[float, str]]:
+    fired = []
+    for inp in inputs:
+        if trig.update(inp):
+            fired.append((inp.t_s, trig.fired_axis))
+    return fired
+
+
+# -- the model file -------------------------------------------------------------------------------
+
+
+def test_the_packaged_model_loads_validates_and_states_its_provenance():
+    model = load_model()
+    assert tuple(model["features"]) == FEATURES
+    prov = model["provenance"]
+    assert prov["seeds"] and set(prov["seeds"]) <= {101, 102, 103}  # tuning seeds only
+    assert prov["fit_date_utc"] and prov["tuning_out_of_fold"]["falls"] > 0
+    assert model["persist"] >= 1 and math.isfinite(model["threshold"])
+    assert isinstance(make_trigger(CFG, 0.01), LearnedTrigger)
+    assert TriggerConfig().kind == "stride_comb"  # not the default
+
+
+@pytest.mark.parametrize(
+    "breakage, message",
+    [
+        (lambda m: m.update(schema=99), "schema"),
+        (lambda m: m.update(features=m["features"][::-1]), "features"),
+        (lambda m: m.update(kind="forest"), "kind"),
+        (lambda m: m.update(threshold=float("nan")), "threshold"),
+        (lambda m: m.update(persist=0), "persist"),
+        (lambda m: m.update(provenance={}), "provenance"),
+    ],
+)
+def test_a_broken_model_file_is_refused_naming_what_is_wrong(breakage, message):
+    model = copy.deepcopy(load_model())
+    breakage(model)
+    with pytest.raises(ValueError, match=message):
+        validate_model(model)
+
+
+def test_a_broken_tree_is_refused():
+    model = copy.deepcopy(load_model())
+    if model["kind"] != "gbt":
+        pytest.skip("the packaged model is not a tree ensemble")
+    tree = model["trees"][0]
+    tree["left"][0] = len(tree["feature"]) + 5
+    with pytest.raises(ValueError, match="child out of range"):
+        validate_model(model)
+    model = copy.deepcopy(load_model())
+    model["trees"][0]["feature"][0] = len(FEATURES)
+    with pytest.raises(ValueError, match="feature"):
+        validate_model(model)
+
+
+def _stump(threshold: float) -> dict:
+    """One tree: x[r_lat] <= threshold -> -1, else +2; base 0.5, rate 0.1."""
+    return {
+        "schema": 1,
+        "features": list(FEATURES),
+        "kind": "gbt",
+        "threshold": 0.0,
+        "persist": 2,
+        "base": 0.5,
+        "learning_rate": 0.1,
+        "provenance": {"seeds": [101]},
+        "trees": [
+            {
+                "depth": 1,
+                "feature": [FEATURES.index("r_lat"), -1, -1],
+                "threshold": [threshold, 0.0, 0.0],
+                "left": [1, 0, 0],
+                "right": [2, 0, 0],
+                "value": [0.0, -1.0, 2.0],
+            }
+        ],
+    }
+
+
+def test_the_tree_walk_computes_the_stated_score_in_float32_like_scikit_learn():
+    ens = TreeEnsemble(_stump(0.1))
+    x = np.zeros(len(FEATURES))
+    assert ens.score(x) == pytest.approx(0.5 - 0.1)
+    x[FEATURES.index("r_lat")] = 0.2
+    assert ens.score(x) == pytest.approx(0.5 + 0.2)
+    # scikit-learn compares float32(x) <= threshold: 0.1 as float32 is above the float64 0.1
+    x[FEATURES.index("r_lat")] = 0.1
+    assert float(np.float32(0.1)) > 0.1 and ens.score(x) == pytest.approx(0.7)
+    x[0] = math.nan
+    assert math.isnan(ens.score(x))  # a row that is not finite has no score (never a fall)
+
+
+def test_the_control_loop_walk_equals_the_batched_walk_of_the_training_script():
+    """:meth:`TreeEnsemble.score` (one row, the control loop) and :meth:`TreeEnsemble.scores` (many rows,
+    the training script's replay and its check against scikit-learn) give the same numbers."""
+    rng = np.random.default_rng(3)
+    model = _stump(0.1)
+    model["trees"] = [
+        {
+            "depth": 3,
+            "feature": [int(f) for f in rng.integers(len(FEATURES), size=7)] + [-1] * 8,
+            "threshold": rng.normal(size=15).tolist(),
+            "left": [2 * j + 1 for j in range(7)] + [0] * 8,
+            "right": [2 * j + 2 for j in range(7)] + [0] * 8,
+            "value": rng.normal(size=15).tolist(),
+        }
+        for _ in range(30)
+    ]
+    xs = rng.normal(size=(200, len(FEATURES)))
+    for compare in ("float32", "float64"):
+        ens = TreeEnsemble({**model, "compare": compare})
+        one = np.array([ens.score(x) for x in xs])
+        np.testing.assert_array_equal(one, ens.scores(xs))
+        assert np.ptp(one) > 1.0  # the rows reach different leaves
+
+
+# -- the features: run time == training replay ------------------------------------------------------
+
+
+def _short(name: str, duration_s: float) -> Scenario:
+    sc = shipped(name)
+    return replace(sc, duration_s=duration_s)
+
+
+def test_run_time_features_equal_the_training_replay_on_the_same_recording():
+    """The controller running the learned trigger, closed loop, computes on every grid sample the same
+    feature row as the training script's replay of the tunnel-off recording of the same trial
+    (the loop is the same until a first trigger)."""
+    sc = _short("nofall_slalom_S1", 8.0)
+    rec = record((sc, 100.0))
+    rep = replay(rec)
+    from sim.backend import InMemoryBackend
+    from sim.trials import trial_config
+    from walker_qp.controller import Controller, make_solver
+
+    cfg = trial_config(sc, {"trigger": {"kind": "learned"}, "control": {"rate_hz": 100.0}})
+    ctl = Controller(cfg, make_solver(cfg))
+    trig = ctl.trigger
+    assert isinstance(trig, LearnedTrigger)
+    rows, last = [], 0
+    backend = InMemoryBackend(cfg, sc)
+    meas = backend.reset()
+    for _ in range(round(sc.total_duration_s / cfg.dt_s)):
+        meas = backend.step(ctl.step(meas))
+        if trig.features.comb.count != last:
+            last = trig.features.comb.count
+            rows.append((trig.features.t_s, trig.features.x.copy()))
+        if ctl.stats.triggers:
+            break
+    assert len(rows) > 500
+    n = len(rows) - 1 if ctl.stats.triggers else len(rows)
+    t_run = np.array([r[0] for r in rows[:n]])
+    x_run = np.array([r[1] for r in rows[:n]])
+    np.testing.assert_array_equal(t_run, rep.t[:n])
+    np.testing.assert_allclose(x_run, rep.x[:n], rtol=0, atol=1e-12)
+    assert rep.warm.sum() > 300 and np.isfinite(rep.x).all()
+
+
+def test_labels_mark_the_fall_window_and_the_walking_before_it():
+    rep_t = np.arange(0.0, 10.0, 0.01)
+    from sim.train_detector import Replay
+
+    rep = Replay(rep_t, np.zeros((rep_t.size, len(FEATURES))), rep_t >= 1.0, np.ones(rep_t.size, bool))
+    y = labels({"onset": 5.0, "fell_at": 5.2, "walking": None}, rep, 0.3)
+    assert (y[rep_t < 1.0] == -1).all() and (y[(rep_t >= 1.0) & (rep_t < 5.0)] == 0).all()
+    assert (y[(rep_t >= 5.0) & (rep_t < 5.2)] == 1).all() and (y[rep_t >= 5.2] == -1).all()
+    y = labels({"onset": math.nan, "fell_at": math.nan}, rep, 0.3)
+    assert (y[rep_t >= 1.0] == 0).all()
+
+
+def test_mirror_is_the_features_of_the_mirrored_scene():
+    """The training's left-right augmentation: the features of a gait mirrored left-right (y and the
+    heading negated, a turn to the other side) are :func:`mirror` of the features of the gait."""
+
+    def flip(inp: TriggerInputs) -> TriggerInputs:
+        r, w, u = inp.torso_reading_m, inp.walker_position_m, inp.walker_velocity_mps
+        assert r is not None and w is not None
+        return replace(
+            inp,
+            torso_reading_m=np.array([r[0], -r[1]]),
+            walker_position_m=np.array([w[0], -w[1]]),
+            walker_heading_rad=-(inp.walker_heading_rad or 0.0),
+            walker_velocity_mps=(u[0], -u[1], -u[2]),
+        )
+
+    gait = synthetic_gait(100.0, 6.0, step_at_s=5.0, step_mps=0.3)
+    turning = [replace(g, walker_heading_rad=0.05 * g.t_s, walker_velocity_mps=(0.5, 0.02, 0.03)) for g in gait]
+    a, b = GridFeatures(CFG), GridFeatures(CFG)
+    xa, xb = [], []
+    for inp in turning:
+        if a.update(inp):
+            xa.append(a.x.copy())
+        if b.update(flip(inp)):
+            xb.append(b.x.copy())
+    np.testing.assert_allclose(mirror(np.array(xa)), np.array(xb), rtol=0, atol=1e-9)
+    assert np.abs(np.array(xa)[:, list(FEATURES).index("r_lat")]).max() > 0.1  # the step is in it
+
+
+def test_offline_decision_rule_is_the_run_time_rule():
+    """The training script's offline decision (over the threshold ``persist`` grid samples in a row)
+    fires on the same grid sample as the run-time trigger."""
+    s = np.array([0.0, 2.0, 2.0, 0.0, 2.0, 2.0, 2.0, 0.0])
+    over = runmin(s, 3) > 1.0
+    assert over.tolist() == [False] * 6 + [True, False]
+    assert offline_events(np.arange(8) * 0.01, over) == [0.06]
+    trig = LearnedTrigger(CFG, 0.01, _stump(0.1))
+    assert trig.persist == 2
+
+
+# -- synthetic gait: quiet, rate independent, a stumble fires -------------------------------------------
+
+
+@pytest.mark.parametrize("rate", [100.0, 1000.0])
+def test_no_trigger_on_periodic_gait(rate):
+    """A minute of strongly one-sided, skewed 5 cm sway at 0.6 m/s (and a slow 0.3 m/s one): no trigger."""
+    for speed, stride in ((0.6, 1.1), (0.3, 1.6)):
+        trig = LearnedTrigger(CFG, 1.0 / rate)
+        assert run(trig, synthetic_gait(rate, 60.0, stride_s=stride, speed_mps=speed)) == []
+
+
+def _first_fire(model: dict | None, rate: float, at: float, step: float, axis: int) -> float | None:
+    fired = run(
+        LearnedTrigger(CFG, 1.0 / rate, model), synthetic_gait(rate, 10.0, step_at_s=at, step_mps=step, axis=axis)
+    )
+    return fired[0][0] if fired else None
+
+
+def test_the_same_decision_at_100_and_1000_hz_on_synthetic_gait():
+    """Stumbles of the torso at three phases of the stride: the packaged model decides the same at 100
+    and 1000 Hz, and fires within one grid sample at both rates.  It fires on the backward ones
+    (0.5-0.6 m/s within the grid's first samples); a torso-only *lateral* stumble, with the walker not
+    following, is outside what it was fitted on (in the simulated falls the walker is pushed along) and
+    does not fire at either rate: that is a property of the model, the agreement is the test's point."""
+    outcomes = []
+    for axis, step in ((0, -0.5), (0, -0.6), (1, 0.5), (1, -0.5)):
+        for at in (8.0, 8.3, 8.6):
+            t100, t1000 = _first_fire(None, 100.0, at, step, axis), _first_fire(None, 1000.0, at, step, axis)
+            outcomes.append((axis, step, at, t100, t1000))
+            if t100 is None or t1000 is None:
+                assert t100 is None and t1000 is None, outcomes[-1]
+            else:
+                assert abs(t100 - t1000) <= 0.01 + 1e-9 and at <= t100 <= at + 0.3, outcomes[-1]
+    assert all(o[3] is not None for o in outcomes if o[0] == 0), outcomes  # every backward stumble fires
+
+
+def test_the_feature_pipeline_is_rate_independent_for_a_lateral_stumble():
+    """The same with a one-tree model on the comb residual alone (r_lat > 0.15 m/s for 5 grid samples,
+    the stride comb's own rule): a lateral stumble fires at 100 and 1000 Hz within one grid sample."""
+    model = {**_stump(0.15), "persist": 5, "base": 0.0}
+    model["trees"][0]["value"] = [0.0, -1.0, 1.0]
+    for at in (8.0, 8.3, 8.6):
+        t100, t1000 = _first_fire(model, 100.0, at, 0.4, 1), _first_fire(model, 1000.0, at, 0.4, 1)
+        assert t100 is not None and t1000 is not None and abs(t100 - t1000) <= 0.01 + 1e-9, (at, t100, t1000)
+        assert at < t100 <= at + 0.25
+
+
+def test_nan_and_invalid_inputs_never_trigger_and_never_crash():
+    trig = LearnedTrigger(CFG, 0.01)
+    inputs = synthetic_gait(100.0, 20.0)
+    bad = [np.full(2, np.nan), np.array([np.inf, 0.0]), np.array([0.0, -np.inf])]
+    for k, inp in enumerate(inputs):
+        if k % 3 == 0:
+            inp = replace(inp, torso_reading_m=bad[k % len(bad)])
+        if k % 7 == 0:
+            inp = replace(inp, walker_heading_rad=math.nan)
+        if k % 11 == 0:
+            inp = replace(inp, walker_velocity_mps=(math.nan, 0.0, 0.0))
+        if k % 13 == 0:
+            inp = replace(inp, walker_position_m=None)
+        assert trig.update(inp) is False
+    # nothing valid at all: no grid sample, no decision
+    trig = LearnedTrigger(CFG, 0.01)
+    for inp in synthetic_gait(100.0, 5.0):
+        assert trig.update(replace(inp, torso_reading_m=np.full(2, np.nan))) is False
+    assert trig.features.comb.count == 0 and math.isnan(trig.score)
+    # a non-finite feature row is not a fall, and restarts the persistence
+    trig = LearnedTrigger(CFG, 0.01, _stump(-1.0))  # over its threshold on any finite row
+    feats = trig.features
+    fired = run(trig, synthetic_gait(100.0, 3.0))
+    assert fired and trig.over >= trig.persist
+    feats.x[:] = np.nan
+    feats.update = lambda inp: True
+    assert trig.update(synthetic_gait(100.0, 3.01)[-1]) is False and trig.over == 0
+
+
+def test_training_refuses_validation_seeds(capsys):
+    assert main(["--seeds", "9001", "101"]) == 2
+    assert "refusing seeds [9001]" in capsys.readouterr().err
+    assert main(["--seeds", "101"]) == 2  # the decision is chosen out of fold: two seeds at least
+
+
+def test_export_matches_scikit_learn():
+    """The JSON export scores exactly as scikit-learn (needs scikit-learn: the training extra)."""
+    pytest.importorskip("sklearn")
+    from sim.train_detector import _with_decision, fit_model
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(3000, len(FEATURES)))
+    y = (x[:, 1] + 0.5 * x[:, 4] ** 2 > 1.0).astype(float)
+    params = {"n_estimators": 20, "max_depth": 3, "learning_rate": 0.1, "min_samples_leaf": 20}
+    model = fit_model(x, y, np.ones(y.size), "gbt", params)  # raises if the export differs by > 1e-9
+    ens = TreeEnsemble(_with_decision(model, 0.0, 1))
+    assert ens.scores(x[:10]).shape == (10,)
+    json.dumps(model)  # serialisable
+    logit = fit_model(x, y, np.ones(y.size), "logistic", {"C": 1.0})
+    assert TreeEnsemble(_with_decision(logit, 0.0, 1)).score(x[0]) == pytest.approx(
+        logit["intercept"] + float(np.dot(logit["coef"], (x[0] - logit["mean"]) / np.array(logit["scale"])))
+    )
+
+
+def test_the_model_path_is_inside_the_package():
+    import walker_qp
+
+    assert MODEL_PATH.parent == Path(walker_qp.__file__).parent / "data"
+    assert WalkerConfig().trigger.kind == "stride_comb"
