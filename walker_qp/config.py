@@ -531,6 +531,13 @@ class TriggerConfig:
     comb_period_window_s: float = param(
         1.0, "s", "stride_comb: the stride period is the lag that best predicts the last this long", lo=0.1, hi=10.0
     )
+    comb_gain_window_s: float = param(
+        0.5,
+        "s",
+        "stride_comb: the stride's prediction is scaled by the least-squares share (0-1) of the last stride's velocity changes that the gait followed over this window (about one step: half the shortest stride, 0.95 s): a pause or the end of walking is not predicted as the last stride",
+        lo=0.02,
+        hi=5.0,
+    )
     comb_persist_s: float = param(
         0.05,
         "s",

@@ -62,11 +62,12 @@ DIRECTIONS: tuple[tuple[str, int, float], ...] = (
 PERIOD_UPDATE_S = 0.1
 
 
-def stride_comb(v: Array, lag_h: int, lag_t: float) -> Array:
-    """``[v(t) - v(t-H)] - [v(t-T) - v(t-T-H)]`` on a history ``v`` (oldest first, rows = samples).
+def stride_comb(v: Array, lag_h: int, lag_t: float, gain: tuple[float, float] = (1.0, 1.0)) -> Array:
+    """``[v(t) - v(t-H)] - g [v(t-T) - v(t-T-H)]`` on a history ``v`` (oldest first, rows = samples).
 
     ``lag_h`` is ``H`` in samples, ``lag_t`` is ``T`` in samples (fractional:
-    linear interpolation), both counted back from the newest row.
+    linear interpolation), both counted back from the newest row; ``gain`` is ``g``
+    per column (:func:`prediction_gain`; 1: the plain comb, bit for bit).
     """
     n = v.shape[0] - 1
 
@@ -83,7 +84,24 @@ def stride_comb(v: Array, lag_h: int, lag_t: float) -> Array:
     # row by row in Python floats (issue #13): the same elementwise operations, in the same order
     now, back = v[n].tolist(), v[n - lag_h].tolist()
     then, before = at(lag_t), at(lag_t + lag_h)
-    return np.array([(a - b) - (c - d) for a, b, c, d in zip(now, back, then, before, strict=True)])
+    return np.array([(a - b) - g * (c - d) for a, b, c, d, g in zip(now, back, then, before, gain, strict=True)])
+
+
+def prediction_gain(cross: float, e_ref: float) -> float:
+    """How much of the stride's prediction the recent gait still follows: ``clip(cross / e_ref, 0, 1)``.
+
+    The least-squares coefficient of the torso's velocity changes over ``H`` in a
+    recent window on the same changes one stride earlier (``cross``: the sum of
+    their products, ``e_ref``: the sum of squares of the earlier ones).  A gait
+    that repeats itself gives 1; a pause or the end of walking (the torso slows
+    and its sway dies out) or a gait that no longer follows its last stride gives
+    less, down to 0, and the comb predicts only that share of the last stride; it
+    never predicts more than the stride itself (at most 1).  No earlier change
+    (``e_ref`` 0): nothing to scale, 1.
+    """
+    if not e_ref > 0.0:
+        return 1.0
+    return min(1.0, max(0.0, cross / e_ref))
 
 
 def amdf_period(lateral: Array, lo: int, hi: int, window: int, work: Array | None = None) -> float | None:
@@ -172,7 +190,10 @@ class StrideCombTrigger:
         self.lo = max(1, round(cfg.comb_stride_min_s / g))
         self.hi = max(self.lo + 2, round(cfg.comb_stride_max_s / g))
         self.window = max(2, round(cfg.comb_period_window_s / g))
-        self.n_hist = self.window + self.hi + self.lag_h + 4
+        self.gain_w = max(1, round(cfg.comb_gain_window_s / g))
+        # the period search's window, or the gain's reference window (H old, one stride back, each
+        # sample a change over H), behind the longest stride
+        self.n_hist = max(self.window, self.gain_w + self.lag_h) + self.hi + self.lag_h + 4
         self.work = np.empty(self.hi - self.lo + 1 + self.window)  # amdf_period's buffers
         self.every = max(1, round(PERIOD_UPDATE_S / g))
         self.persist = max(1, round(cfg.comb_persist_s / g))
@@ -197,6 +218,8 @@ class StrideCombTrigger:
         self._state_flat = self.state.reshape(-1)  # a view: slice assignment into it allocates nothing
         self.u_prev: Array | None = None
         self.hist = np.zeros((self.n_hist, 2))
+        self.ah = np.zeros((self.n_hist, 2))  # (forward, lateral) velocity change over H, per row of hist
+        self.gain = np.ones(2)  # (forward, lateral) share of the stride's prediction kept (prediction_gain)
         self.lateral = np.zeros(self.n_hist)
         self.count = 0
         self.period_s = 2.0 * self.cfg.sgc_step_time_s
@@ -243,10 +266,15 @@ class StrideCombTrigger:
         c, s = math.cos(heading), math.sin(heading)
         row = (c * vx + s * vy, -s * vx + c * vy)
         if self.count < self.n_hist:
-            self.hist[self.count] = row
+            k = self.count
         else:
             self.hist[:-1] = self.hist[1:]
-            self.hist[-1] = row
+            self.ah[:-1] = self.ah[1:]
+            k = self.n_hist - 1
+        self.hist[k] = row
+        if k >= self.lag_h:
+            fb, lb = self.hist[k - self.lag_h].tolist()
+            self.ah[k] = (row[0] - fb, row[1] - lb)
         self.count += 1
         h = self.hist[: min(self.count, self.n_hist)]
         self.lateral[: h.shape[0]] = h[:, 1]  # contiguous, for the period search
@@ -258,7 +286,22 @@ class StrideCombTrigger:
         if h.shape[0] < self.period_s / self.grid_s + self.lag_h + 2:
             self.residual[:] = 0.0
             return False
-        self.residual[:] = stride_comb(h, self.lag_h, self.period_s / self.grid_s)  # in place: no new objects
+        # the gain (prediction_gain): the regression of the velocity changes over the gain window, ending
+        # comb_persist_s ago (the samples a decision is taken on are not in it), on the same window one
+        # stride earlier
+        n = h.shape[0]
+        end = n - self.persist
+        ref_end = end - round(self.period_s / self.grid_s)
+        if ref_end - self.gain_w >= self.lag_h:
+            x = self.ah[end - self.gain_w : end]
+            y = self.ah[ref_end - self.gain_w : ref_end]
+            cf, cl = np.einsum("ij,ij->j", x, y).tolist()
+            ef, el = np.einsum("ij,ij->j", y, y).tolist()
+            self.gain[:] = (prediction_gain(cf, ef), prediction_gain(cl, el))
+        else:
+            self.gain[:] = 1.0
+        gf, gl = self.gain.tolist()
+        self.residual[:] = stride_comb(h, self.lag_h, self.period_s / self.grid_s, (gf, gl))  # in place
         # the innovation test: the comb's recent prediction error (RMS, gap old so a fall's own rise does
         # not raise it before it is judged) sets a floor of comb_innovation_sigmas x RMS under the threshold
         old = self.res_hist[self.judged % self.res_hist.shape[0]].copy() if self.judged > self.gap else None
