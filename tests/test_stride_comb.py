@@ -5,10 +5,10 @@ Closed-loop tests (issue 11) and what the thesis SGC (``trigger.kind = "sgc"``) 
 trials at 100 Hz when they were written:
 
 * onset-phase sweep on the shipped five subjects, three phases of a stride each: the SGC detects
-  9 of 15 and false-triggers before the onset in 6 (S3, S5); the stride comb detects 12 of 15 with
+  9 of 15 and false-triggers before the onset in 6 (S3, S5); the stride comb detects 10 of 15 with
   no early trigger -- "every onset detected" is not met by either (strict xfail below);
 * a side-step series with 1 s pauses and a strongly one-sided gait: the SGC fires 2 and 1 times,
-  the stride comb 2 and 1 times -- not met by either (strict xfail below);
+  the stride comb none since its prediction gain (2 and 1 before);
 * the same decision at 100 and 1000 Hz on a set of trials: met on the shipped falls used here;
 * a forward fall caught: the SGC is lateral only and detects no forward fall (0 of the five shipped
   ones, docs/fall-prevention.md); the stride comb detects forward_fall_S1 within 0.3 s and the
@@ -27,7 +27,7 @@ from sim.evaluation.runner import run_population_trial
 from sim.patient import Fall, Segment, sway_shape
 from sim.scenario import Scenario, shipped
 from walker_qp.config import TriggerConfig
-from walker_qp.stride_comb import StrideCombTrigger, amdf_period, stride_comb
+from walker_qp.stride_comb import StrideCombTrigger, amdf_period, prediction_gain, stride_comb
 from walker_qp.triggers import TriggerInputs, make_trigger
 
 CFG = TriggerConfig(kind="stride_comb")
@@ -43,21 +43,40 @@ def synthetic_gait(
     speed_mps: float = 0.6,
     step_at_s: float | None = None,
     step_mps: float = 0.0,
+    stop_at_s: float | None = None,
 ) -> list[TriggerInputs]:
-    """Walking straight along x with a skewed, one-sided sway, and optionally a lateral velocity step."""
+    """Walking straight along x with a skewed, one-sided sway, and optionally a lateral velocity step
+    and a stop (from ``stop_at_s`` the speed and the sway die out with the patient model's 0.6 s)."""
     dt = 1.0 / rate_hz
     out = []
     z2 = np.zeros(2)
     for k in range(1, round(duration_s * rate_hz) + 1):
         t = k * dt
         ramp = 1.0 - math.exp(-t / 0.6)  # a smooth start from standing, like the patient model's
-        x = speed_mps * (t - 0.6 * ramp) + ramp * 0.006 * math.sin(4 * math.pi * t / stride_s)  # surge: 2/stride
+        x = speed_mps * (t - 0.6 * ramp)
+        if stop_at_s is not None and t > stop_at_s:
+            ramp_s = 1.0 - math.exp(-stop_at_s / 0.6)
+            x = speed_mps * (stop_at_s - 0.6 * ramp_s) + speed_mps * ramp_s * 0.6 * (
+                1.0 - math.exp(-(t - stop_at_s) / 0.6)
+            )
+            ramp = ramp_s * math.exp(-(t - stop_at_s) / 0.6)
+        x += ramp * 0.006 * math.sin(4 * math.pi * t / stride_s)  # surge: 2/stride
         y = ramp * amp_m * sway_shape((t / stride_s) % 1.0, skew, asym)
         if step_at_s is not None and t > step_at_s:
             y += step_mps * (t - step_at_s)
         out.append(
-            TriggerInputs(t, dt, z2, z2, z2, 0.0, 0.0, torso_reading_m=np.array([x, y]),
-                          walker_heading_rad=0.0, walker_position_m=np.array([x - 0.2, 0.0]))
+            TriggerInputs(
+                t,
+                dt,
+                z2,
+                z2,
+                z2,
+                0.0,
+                0.0,
+                torso_reading_m=np.array([x, y]),
+                walker_heading_rad=0.0,
+                walker_position_m=np.array([x - 0.2, 0.0]),
+            )
         )
     return out
 
@@ -113,6 +132,39 @@ def test_steady_skewed_gait_stays_quiet_and_a_velocity_step_fires_at_once():
     assert fired and fired[0][1] == "left" and 9.0 < fired[0][0] <= 9.2
 
 
+def test_prediction_gain_is_the_share_of_the_last_stride_the_gait_followed():
+    """The least-squares coefficient, clipped to [0, 1]: a repeated stride 1, half its size 0.5, the
+    opposite of it or standing 0, a growing gait still 1 (never more than the stride predicts)."""
+    y = np.sin(np.linspace(0.0, 3.0, 50))
+    for now, g in ((y, 1.0), (0.5 * y, 0.5), (-y, 0.0), (0.0 * y, 0.0), (2.0 * y, 1.0)):
+        assert prediction_gain(float(now @ y), float(y @ y)) == pytest.approx(g, abs=1e-12)
+    assert prediction_gain(0.0, 0.0) == 1.0  # nothing one stride back: nothing to scale
+
+
+def test_a_stop_is_not_a_residual_and_a_fall_from_standing_still_fires():
+    """Walking stops at 6 s (speed and sway die out with 0.6 s): the plain comb, which subtracts the
+    last stride's sway from a torso that no longer sways, would reach 0.2 m/s laterally, beyond the
+    0.15 m/s threshold; the gained comb stays below three quarters of it and does not fire (forward, the stop's
+    own deceleration, 0.13 m/s within H from 0.6 m/s, is real and stays).  A 0.3 m/s lateral velocity step at
+    9.5 s, the patient standing, fires "left" within 0.2 s."""
+    trig = StrideCombTrigger(CFG, 0.005)
+    plain, gained, fired, last = [], [], [], -1
+    for inp in synthetic_gait(200.0, 9.0, stop_at_s=6.0):
+        if trig.update(inp):
+            fired.append((inp.t_s, trig.fired_axis))
+        if trig.count != last and inp.t_s > 6.0:
+            last = trig.count
+            h = trig.hist[: min(trig.count, trig.n_hist)]
+            plain.append(abs(stride_comb(h, trig.lag_h, trig.period_s / trig.grid_s)[1]))
+            gained.append(abs(trig.residual[1]))
+    assert fired == []
+    assert max(plain) > 0.2 and max(gained) < 0.75 * CFG.comb_lateral_mps, (max(plain), max(gained))
+    _, fired = run(
+        StrideCombTrigger(CFG, 0.005), synthetic_gait(200.0, 11.0, step_at_s=9.5, step_mps=0.3, stop_at_s=6.0)
+    )
+    assert fired and fired[0][1] == "left" and 9.5 < fired[0][0] <= 9.7, fired
+
+
 def test_the_detector_runs_on_its_own_grid_at_every_rate():
     """100, 200, 500 and 1000 Hz: the same grid samples and residuals to 0.01 m/s, the same decision
     at the same grid time (the detector averages each 10 ms interval, then filters on that grid)."""
@@ -157,8 +209,14 @@ def _phase_sweep() -> list[Scenario]:
         for k in range(3):
             onset = round(base.fall.onset_s + k * base.subject.stride_time_s / 3, 3)
             out.append(
-                Scenario(f"S{i}_phase{k}", base.subject, base.segments, Fall(onset, base.fall.direction), base.seed,
-                         round(onset + 2.0, 3))  # detection is decided within 2 s of the onset
+                Scenario(
+                    f"S{i}_phase{k}",
+                    base.subject,
+                    base.segments,
+                    Fall(onset, base.fall.direction),
+                    base.seed,
+                    round(onset + 2.0, 3),
+                )  # detection is decided within 2 s of the onset
             )
     return out
 
@@ -178,17 +236,25 @@ def sweep_rows() -> list[dict]:
 
 def test_onset_phase_sweep_detections_are_prompt_and_no_trigger_comes_early(sweep_rows):
     """What the stride comb does on the sweep, asserted: no trigger before any onset, and at least
-    12 of the 15 onsets detected, 8 of them within 0.15 s (the thesis SGC on the same 15 at 100 Hz:
-    9 detected, six trials false-triggered before the onset)."""
+    10 of the 15 onsets detected, 7 of them within 0.15 s (the thesis SGC on the same 15 at 100 Hz:
+    9 detected, six trials false-triggered before the onset).  Before the prediction gain 12 were
+    "detected": S1 and S5 phase 1 only 1.27 and 1.37 s after the onset, to the left for falls to
+    the right, by the stale prediction itself (the torso had come to rest in the harness and the comb
+    subtracted its last sway: the mechanism of the side-step series' false triggers), and 8 within
+    0.15 s: S4 phase 2, whose fall reverses the sway, now after 0.153 s instead of 0.113 s (the gain
+    sees the reversal as a gait that stopped following its stride)."""
     assert all(r["false_triggers"] == 0 for r in sweep_rows)
     detected = [r for r in sweep_rows if _detected(r)]
-    assert len(detected) >= 12, [r["scenario"] for r in sweep_rows if not _detected(r)]
-    assert sum(r["detection_latency_s"] <= 0.15 for r in detected) >= 8
+    assert len(detected) >= 10, [r["scenario"] for r in sweep_rows if not _detected(r)]
+    assert sum(r["detection_latency_s"] <= 0.15 for r in detected) >= 7
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11 target not met: stride_comb misses S2 phase 2, S4 phases 0-1 (12/15)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 11 target not met: stride_comb misses S1 phase 1, S2 phase 2, S4 phases 0-1, S5 phase 1 (10/15)",
+)
 def test_onset_phase_sweep_every_onset_detected(sweep_rows):
-    """Issue 11: every onset of the shipped subjects detected (SGC: 9/15; stride comb: 12/15)."""
+    """Issue 11: every onset of the shipped subjects detected (SGC: 9/15; stride comb: 10/15)."""
     missed = [r["scenario"] for r in sweep_rows if not _detected(r)]
     assert missed == []
 
@@ -204,16 +270,19 @@ def _side_step_series() -> Scenario:
 
 def _one_sided() -> Scenario:
     sub = replace(shipped("fall_S1").subject, sway_asymmetry=0.5, sway_skew=0.3, sway_amplitude_m=0.05)
-    segs = (Segment("straight", 12.0, sub.speed_mps), Segment("turn", 5.0, 0.8 * sub.speed_mps, 0.4),
-            Segment("straight", 6.0, sub.speed_mps))
+    segs = (
+        Segment("straight", 12.0, sub.speed_mps),
+        Segment("turn", 5.0, 0.8 * sub.speed_mps, 0.4),
+        Segment("straight", 6.0, sub.speed_mps),
+    )
     return Scenario("one_sided", sub, segs, None, 8, 24.0)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11 target not met: stride_comb fires twice on the side-step series "
-                   "and once on the one-sided gait (the SGC: twice and once)")
 def test_side_step_series_and_one_sided_gait_do_not_trigger():
     """Issue 11: a side-step series with 1 s pauses and a strongly one-sided gait (asymmetry 0.5,
-    skew 0.3, 5 cm sway, a turn): no trigger."""
+    skew 0.3, 5 cm sway, a turn): no trigger.  Before the prediction gain the stride comb fired twice
+    and once here (the SGC too): after a pause and at the end of walking it subtracted the last
+    stride's sway from a torso that had stopped swaying."""
     rows = [run_population_trial(sc, TRIGGER, 100.0) for sc in (_side_step_series(), _one_sided())]
     assert [r["false_triggers"] for r in rows] == [0, 0]
 
