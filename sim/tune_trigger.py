@@ -92,6 +92,7 @@ def record(job: tuple[Scenario, float]) -> dict[str, Any]:
             backend.world.patient.state.outcome_time_s if backend.world.patient.state.outcome == "fell" else None
         ),
         "tags": dict(getattr(sc, "tags", {}) or {}),
+        "segments": [(seg.kind, seg.duration_s) for seg in sc.segments],
     }
 
 
@@ -287,16 +288,35 @@ def _onset_index(rec: dict[str, Any]) -> int:
     return int(np.searchsorted(rec["inputs"][:, 0], rec["fall"][0]))
 
 
+def segment_at(rec: dict[str, Any], t: float) -> str:
+    """The path's moment at ``t``: ``previous>current`` segment kind (``-`` none before, ``end`` past the last)."""
+    t0, prev = 0.0, "-"
+    for kind, dur in rec.get("segments", ()):
+        if t < t0 + dur:
+            return f"{prev}>{kind}"
+        prev, t0 = kind, t0 + dur
+    return f"{prev}>end"
+
+
 def comb_figures(
     recs: list[dict[str, Any]], reps: list[dict[str, np.ndarray]], th: dict[str, float], persist: int
 ) -> dict[str, Any]:
     """False triggers per hour of tuning walking, detection and latency of the tuning falls (offline)."""
     hours = sum(float(r["walking"][: _onset_index(r)].sum()) * r["dt_s"] for r in recs) / 3600.0
     false, lat, missed = 0, [], []
+    by_session: dict[str, int] = {}
+    by_moment: dict[str, int] = {}
     for r, rep in zip(recs, reps, strict=True):
         onset = r["fall"][0] if r["fall"] else math.inf
         ev = sorted(t for nm in COMB_KEYS for t in comb_events(rep, nm, th[COMB_KEYS[nm]], persist, math.inf))
-        false += sum(1 for k, t in enumerate(ev) if t < onset and (k == 0 or t - ev[k - 1] > EVENT_GAP_S))
+        fts = [t for k, t in enumerate(ev) if t < onset and (k == 0 or t - ev[k - 1] > EVENT_GAP_S)]
+        false += len(fts)
+        tags = r.get("tags", {})
+        kind = tags.get("session") or f"fall trial ({tags.get('moment', '?')}), before the onset"
+        for t in fts:
+            by_session[kind] = by_session.get(kind, 0) + 1
+            m = segment_at(r, t)
+            by_moment[m] = by_moment.get(m, 0) + 1
         if r["fall"]:
             hit = [t for t in ev if t >= onset and (not r["fell_at"] or t < r["fell_at"])]
             (lat.append(hit[0] - onset) if hit else missed.append(r["name"]))
@@ -308,6 +328,8 @@ def comb_figures(
         "latency_s_p50": float(np.percentile(lat, 50)) if lat else None,
         "latency_s_p95": float(np.percentile(lat, 95)) if lat else None,
         "missed": missed,
+        "false_by_session": dict(sorted(by_session.items(), key=lambda kv: -kv[1])),
+        "false_by_moment": dict(sorted(by_moment.items(), key=lambda kv: -kv[1])),
     }
 
 
@@ -367,6 +389,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{figs['detected']}/{figs['falls']}, latency p50 {figs['latency_s_p50']}, p95 {figs['latency_s_p95']}"
             + (f", false triggers {figs['false_triggers_per_hour']}/h" if "false_triggers_per_hour" in figs else "")
         )
+        for key in ("false_by_session", "false_by_moment"):
+            if key in figs:
+                print(f"# {key}: " + ", ".join(f"{k} {v}" for k, v in figs[key].items()))
     return 0
 
 

@@ -309,3 +309,15 @@ def test_same_decision_at_100_and_1000_hz():
         assert [r["false_triggers"] for r in rows] == [0, 0], name
         assert all(_detected(r) for r in rows), name
         assert abs(rows[0]["triggered_at_s"] - rows[1]["triggered_at_s"]) <= 0.05, name
+
+
+def test_tuning_replay_names_the_moment_of_a_false_trigger():
+    """sim/tune_trigger.py's breakdown of the tuning false triggers: the path segment at the trigger
+    and the one before it (the transitions the comb confuses with a fall)."""
+    from sim.tune_trigger import segment_at
+
+    rec = {"segments": [("straight", 3.0), ("stop", 1.0), ("side_step", 3.0)]}
+    assert segment_at(rec, 1.0) == "->straight"
+    assert segment_at(rec, 3.5) == "straight>stop"
+    assert segment_at(rec, 4.0) == "stop>side_step"
+    assert segment_at(rec, 9.0) == "side_step>end"
