@@ -17,10 +17,17 @@ So the trigger watches the change of the torso's velocity over the fall's time
 scale ``H`` (``comb_window_s``) *minus the change over the same window one
 stride earlier*, in the walker's heading frame (forward, lateral)::
 
-    r(t) = [v(t) - v(t - H)] - [v(t - T) - v(t - T - H)]      [m/s]
+    r(t) = [v(t) - v(t - H)] - g [v(t - T) - v(t - T - H)]      [m/s]
 
 a comb filter that is zero for any stride-periodic gait and equals the fall's
-own velocity change from its first sample on.  ``T`` is the lag at which the
+own velocity change from its first sample on.  ``g`` in [0, 1] (per axis,
+:func:`prediction_gain`) is the share of the last stride the gait still
+follows: the least-squares coefficient of the velocity changes over the last
+``comb_gain_window_s`` (ending ``comb_persist_s`` ago) on the same changes one
+stride earlier.  1 for a gait that repeats itself; less when the torso slows
+and its sway dies out (a pause, the end of walking), so that the comb does not
+subtract a stride the patient no longer makes -- without it the "residual" of a
+torso that has stopped is minus its last stride.  ``T`` is the lag at which the
 gait best predicts itself: the minimum of the average squared difference of
 the lateral velocity with itself (AMDF) over the last ``comb_period_window_s``,
 re-estimated every 0.1 s.  A direction fires when ``|r|`` exceeds its threshold
