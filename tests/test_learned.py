@@ -9,15 +9,16 @@ import copy
 import json
 import math
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from sim.patient import sway_shape
 from sim.scenario import Scenario, shipped
 from sim.train_detector import events as offline_events
 from sim.train_detector import labels, main, mirror, record, replay, runmin
+from tests.gait import synthetic_gait as _gait
 from walker_qp.config import TriggerConfig, WalkerConfig
 from walker_qp.learned import (
     FEATURES,
@@ -33,49 +34,8 @@ from walker_qp.triggers import TriggerInputs, make_trigger
 CFG = TriggerConfig(kind="learned")
 
 
-def synthetic_gait(
-    rate_hz: float,
-    duration_s: float,
-    stride_s: float = 1.1,
-    amp_m: float = 0.05,
-    skew: float = 0.3,
-    asym: float = 0.5,
-    speed_mps: float = 0.6,
-    step_at_s: float | None = None,
-    step_mps: float = 0.0,
-    axis: int = 1,
-) -> list[TriggerInputs]:
-    """Walking along x with a skewed one-sided sway (the walker 0.2 m behind, moving with the torso's
-    mean), optionally a velocity step of the torso alone (a stumble) on ``axis`` after ``step_at_s``."""
-    dt = 1.0 / rate_hz
-    out = []
-    z2 = np.zeros(2)
-    for k in range(1, round(duration_s * rate_hz) + 1):
-        t = k * dt
-        ramp = 1.0 - math.exp(-t / 0.6)
-        x = speed_mps * (t - 0.6 * ramp) + ramp * 0.006 * math.sin(4 * math.pi * t / stride_s)
-        y = ramp * amp_m * sway_shape((t / stride_s) % 1.0, skew, asym)
-        wx = speed_mps * (t - 0.6 * ramp) - 0.2
-        p = [x, y]
-        if step_at_s is not None and t > step_at_s:
-            p[axis] += step_mps * (t - step_at_s)
-        u = speed_mps * ramp
-        out.append(
-            TriggerInputs(
-                t,
-                dt,
-                z2,
-                z2,
-                z2,
-                0.0,
-                0.0,
-                (u, 0.0, 0.0),
-                torso_reading_m=np.array(p),
-                walker_heading_rad=0.0,
-                walker_position_m=np.array([wx, 0.0]),
-            )
-        )
-    return out
+#: the walker on the torso's mean path, with its commanded twist (the learned features read both)
+synthetic_gait = partial(_gait, walker_on_mean_path=True, commanded_twist=True)
 
 
 def run(trig: LearnedTrigger, inputs: list[TriggerInputs]) -> list[tuple[float, str]]:

@@ -17,7 +17,6 @@ trials at 100 Hz when they were written:
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import numpy as np
@@ -26,6 +25,7 @@ import pytest
 from sim.evaluation.runner import run_population_trial
 from sim.patient import Fall, Segment, sway_shape
 from sim.scenario import Scenario, shipped
+from tests.gait import synthetic_gait
 from walker_qp.config import TriggerConfig
 from walker_qp.stride_comb import StrideCombTrigger, amdf_period, prediction_gain, stride_comb
 from walker_qp.triggers import TriggerInputs, make_trigger
@@ -33,52 +33,6 @@ from walker_qp.triggers import TriggerInputs, make_trigger
 CFG = TriggerConfig(kind="stride_comb")
 
 
-def synthetic_gait(
-    rate_hz: float,
-    duration_s: float,
-    stride_s: float = 1.1,
-    amp_m: float = 0.05,
-    skew: float = 0.3,
-    asym: float = 0.5,
-    speed_mps: float = 0.6,
-    step_at_s: float | None = None,
-    step_mps: float = 0.0,
-    stop_at_s: float | None = None,
-) -> list[TriggerInputs]:
-    """Walking straight along x with a skewed, one-sided sway, and optionally a lateral velocity step
-    and a stop (from ``stop_at_s`` the speed and the sway die out with the patient model's 0.6 s)."""
-    dt = 1.0 / rate_hz
-    out = []
-    z2 = np.zeros(2)
-    for k in range(1, round(duration_s * rate_hz) + 1):
-        t = k * dt
-        ramp = 1.0 - math.exp(-t / 0.6)  # a smooth start from standing, like the patient model's
-        x = speed_mps * (t - 0.6 * ramp)
-        if stop_at_s is not None and t > stop_at_s:
-            ramp_s = 1.0 - math.exp(-stop_at_s / 0.6)
-            x = speed_mps * (stop_at_s - 0.6 * ramp_s) + speed_mps * ramp_s * 0.6 * (
-                1.0 - math.exp(-(t - stop_at_s) / 0.6)
-            )
-            ramp = ramp_s * math.exp(-(t - stop_at_s) / 0.6)
-        x += ramp * 0.006 * math.sin(4 * math.pi * t / stride_s)  # surge: 2/stride
-        y = ramp * amp_m * sway_shape((t / stride_s) % 1.0, skew, asym)
-        if step_at_s is not None and t > step_at_s:
-            y += step_mps * (t - step_at_s)
-        out.append(
-            TriggerInputs(
-                t,
-                dt,
-                z2,
-                z2,
-                z2,
-                0.0,
-                0.0,
-                torso_reading_m=np.array([x, y]),
-                walker_heading_rad=0.0,
-                walker_position_m=np.array([x - 0.2, 0.0]),
-            )
-        )
-    return out
 
 
 def run(trig: StrideCombTrigger, inputs: list[TriggerInputs]) -> tuple[np.ndarray, list[tuple[float, str]]]:

@@ -125,7 +125,8 @@ class GridFeatures:
             comb_forward_mps=_OUT_OF_REACH_MPS,
             comb_backward_mps=_OUT_OF_REACH_MPS,
         )
-        self.comb = StrideCombTrigger(quiet)
+        # the plain comb (no prediction gain): the features the shipped model was fitted on (issue 11)
+        self.comb = StrideCombTrigger(quiet, gain=False)
         self.lag_h = self.comb.lag_h
         self.lag_long = max(1, round(LONG_WINDOW_S / self.comb.grid_s))
         self.reset()

@@ -164,6 +164,16 @@ class _Slot:
 class StrideCombTrigger:
     """Torso velocity change against the stride-periodic prediction, four directions.
 
+    Parameters
+    ----------
+    cfg
+        The ``[trigger]`` configuration (its ``comb_*`` keys).
+    dt_s
+        Control period [s] (unused: the detector runs on its own ``comb_grid_s`` grid).
+    gain
+        Scale the stride's prediction by :func:`prediction_gain` (default); False is the plain comb,
+        ``g = 1``, whose features the learned detector was fitted on.
+
     Attributes
     ----------
     residual
@@ -184,8 +194,9 @@ class StrideCombTrigger:
     var_weight = _Slot("_floats", 1, float)
     score = _Slot("_floats", 2, float)
 
-    def __init__(self, cfg: TriggerConfig, dt_s: float | None = None) -> None:
+    def __init__(self, cfg: TriggerConfig, dt_s: float | None = None, gain: bool = True) -> None:
         self.cfg = cfg
+        self.use_gain = gain
         g = cfg.comb_grid_s
         self.grid_s = g
         w = cfg.comb_filter_bandwidth_rad_s
@@ -299,7 +310,7 @@ class StrideCombTrigger:
         n = h.shape[0]
         end = n - self.persist
         ref_end = end - round(self.period_s / self.grid_s)
-        if ref_end - self.gain_w >= self.lag_h:
+        if self.use_gain and ref_end - self.gain_w >= self.lag_h:
             x = self.ah[end - self.gain_w : end]
             y = self.ah[ref_end - self.gain_w : ref_end]
             cf, cl = np.einsum("ij,ij->j", x, y).tolist()
