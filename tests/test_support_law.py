@@ -161,15 +161,15 @@ def test_pose_error_bounds_on_u_turns_and_turning_in_place_at_100_hz_and_1_khz(k
 @pytest.mark.parametrize("name", ["pnofall_9001_011_speed_changes", "pnofall_9001_051_speed_changes"])
 def test_pose_error_bound_on_long_walks_is_a_share_of_the_path(name):
     """The population bound stated in docs/fall-prevention.md: over a whole validation session at
-    100 Hz the position error stays within 2.1 % of the path walked and the heading within 2 degrees.
-    These two speed-changes sessions (32-35 m) were the worst with the caster angles homed on the
+    100 Hz the position error stays within 1 % of the path walked and the heading within 2 degrees.
+    These two speed-changes sessions (27-40 m) were the worst with the caster angles homed on the
     first encoder reading alone: 1.53 m and 0.77 m / 39 degrees; with the default 0.2 s reference
     window (estimator.caster_reference_window_s) they keep the bound."""
     _, sessions = generate_population(0, 9001, nofall_min=60)
     sc = next(s for s in sessions if s.name == name)
     r = run_population_trial(sc, "none", 100.0)  # the evaluation's own keys (RunStats), the tunnel off
     pos, head, path = r["pose_error_max_m"], r["heading_error_max_deg"], r["walker_path_m"]
-    assert path > 30.0 and head < 2.0 and pos < 0.021 * path, (name, pos, head, path)
+    assert path > 25.0 and head < 2.0 and pos < 0.01 * path, (name, pos, head, path)
 
 
 # -- support law ------------------------------------------------------------------------
