@@ -309,6 +309,26 @@ def test_slow_disk_counts_drops_and_never_blocks_the_caller(tmp_path: Path):
     assert rep.missing == st["log_dropped"] and cycles[-1]["cycle"] == 200
 
 
+def test_the_summary_of_a_realtime_run_waits_for_room_where_cycles_are_dropped(tmp_path: Path):
+    """A record written after the loop (the summary, the configuration before it) waits for the
+    writer; a cycle record never does.  Under load the summary of a real-time run used to be dropped
+    behind a full queue of cycles, counted among the cycles' drops (one more than the gaps: the
+    SIGINT/SIGTERM stop test saw 837 logged + 9 dropped against 845 cycles)."""
+    w = CycleLogWriter(tmp_path / "end.mcap", realtime=True, queue_size=4, fsync=False)
+    _slow_sink(w, 0.005)
+    for i in range(40):  # far faster than the sink: the queue stays full
+        w.write(CYCLE_TOPIC, i * 0.001, {"cycle": i})
+    dropped_cycles = w.dropped
+    assert dropped_cycles > 20 and w._q.full()
+    assert w.write(SUMMARY_TOPIC, 0.04, {"cycles": 40}, wait=True)  # waited for room
+    assert w.dropped == dropped_cycles
+    w.close()
+    rep = ReadReport()
+    cycles = read_cycles(tmp_path / "end.mcap", rep)
+    assert len(cycles) + w.dropped == 40 and rep.missing == w.dropped
+    assert list(read_messages(tmp_path / "end.mcap", SUMMARY_TOPIC)) == [{"cycles": 40}]
+
+
 def _slow_sink(w: CycleLogWriter, sink_s: float) -> None:
     real = w._w.add_message
 

@@ -307,10 +307,11 @@ class CycleLogWriter:
         self._thread.start()
 
     # -- the control thread's side ------------------------------------------------------------------
-    def write(self, topic: str, t_s: float, message: dict[str, Any]) -> bool:
+    def write(self, topic: str, t_s: float, message: dict[str, Any], wait: bool = False) -> bool:
         """Queue one JSON message stamped ``t_s`` [s].
 
-        In real time it never blocks (a full queue drops the record); in simulated time it
+        In real time it never blocks (a full queue drops the record); in simulated time, or with
+        ``wait`` (a record written outside the control loop: the configuration, the summary), it
         waits for room (at most :data:`STALL_TIMEOUT_S`, then drops while the writer stalls).
 
         Returns
@@ -327,7 +328,7 @@ class CycleLogWriter:
         try:
             self._q.put_nowait(item)
         except queue.Full:
-            if self.realtime or self._stalled:
+            if (self.realtime and not wait) or self._stalled:
                 self.dropped += 1
                 return False
             t0 = time.perf_counter()
@@ -351,7 +352,7 @@ class CycleLogWriter:
         return True
 
     def write_config(self, cfg: Any) -> None:
-        self.write(CONFIG_TOPIC, 0.0, dataclasses.asdict(cfg))
+        self.write(CONFIG_TOPIC, 0.0, dataclasses.asdict(cfg), wait=True)  # before the loop: no deadline yet
 
     def stats(self) -> dict[str, Any]:
         """Counters for the run summary."""

@@ -416,7 +416,9 @@ def _finish(
         summary["error"] = f"{type(error).__name__}: {error}"
     summary.update(log.stats())
     if log.error is None:
-        log.write(SUMMARY_TOPIC, summary["sim_duration_s"], summary)
+        # after the loop: wait for room (a full queue in a real-time run used to drop the summary itself,
+        # and count it among the cycles' drops)
+        log.write(SUMMARY_TOPIC, summary["sim_duration_s"], summary, wait=True)
     log.close()
     summary.update(log.stats())  # the summary itself and the close may have failed to write
     if log.error is not None:
