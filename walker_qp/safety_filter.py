@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import operator
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -149,12 +150,22 @@ def scale_into(u: Array, g: Array, h: Array, margin: float = GUARD_MARGIN) -> tu
     over = gu > hm
     if not np.any(over):
         return u, 1.0
-    lam = max(0.0, min(1.0, float(np.min(hm[over] / gu[over]))))
-    out = lam * u
-    while lam > 0.0 and np.any(g @ out > hm):  # rounding in g @ (lam u): shrink until exact
-        lam = lam * (1.0 - 1e-9) if lam > 1e-300 else 0.0
-        out = lam * u
-    return out, lam
+    return _ratio_test(hm, gu, over, lambda lam: lam * u, g, hm)
+
+
+def _ratio_test(
+    slack: Array, gd: Array, over: NDArray[np.bool_], point: Callable[[float], Array], g: Array, hm: Array
+) -> tuple[Array, float]:
+    """The largest ``mu`` in [0, 1] with ``g_r point(mu) <= hm_r`` on every row, the point moving by
+    ``gd`` per unit of ``mu`` against each row's ``slack`` (``over``: the rows it would cross at 1;
+    at least one); a final loop absorbs rounding.  The one ratio test of :func:`scale_into` (towards
+    0) and :func:`step_into` (along a step)."""
+    mu = max(0.0, min(1.0, float(np.min(slack[over] / gd[over]))))
+    out = point(mu)
+    while mu > 0.0 and np.any(g @ out > hm):  # rounding in g @ point(mu): shrink until exact
+        mu = mu * (1.0 - 1e-9) if mu > 1e-300 else 0.0
+        out = point(mu)
+    return out, mu
 
 
 def step_into(u_from: Array, u_to: Array, g: Array, h: Array, margin: float = GUARD_MARGIN) -> tuple[Array, float]:
@@ -180,15 +191,11 @@ def step_into(u_from: Array, u_to: Array, g: Array, h: Array, margin: float = GU
         return scale_into(u_to, g, h, margin)[0], math.nan
     d = u_to - u_from
     gd = g @ d
-    over = gd > hm - gf
+    slack = hm - gf
+    over = gd > slack
     if not np.any(over):
         return u_to, 1.0
-    mu = max(0.0, min(1.0, float(np.min((hm - gf)[over] / gd[over]))))
-    out = u_from + mu * d
-    while mu > 0.0 and np.any(g @ out > hm):  # rounding: shrink until exact (mu = 0 is u_from, inside)
-        mu = mu * (1.0 - 1e-9) if mu > 1e-300 else 0.0
-        out = u_from + mu * d
-    return out, mu
+    return _ratio_test(slack, gd, over, lambda mu: u_from + mu * d, g, hm)  # mu = 0 is u_from, inside
 
 
 def enforce_hard_limits(

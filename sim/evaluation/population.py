@@ -136,10 +136,9 @@ def _mean(vals: Sequence[float]) -> float | None:
     return float(np.mean(vals)) if len(vals) else None
 
 
-def _max_of(rows: Sequence[dict[str, Any]], key: str) -> float | None:
-    """The largest ``row[key]`` over the rows that have it (None: no row has it)."""
-    vals = [r[key] for r in rows if r.get(key) is not None]
-    return max(vals) if vals else None
+def _present(rows: Sequence[dict[str, Any]], key: str) -> list[float]:
+    """``row[key]`` of the rows that have it (a simulated run's truth-based keys; None on hardware)."""
+    return [r[key] for r in rows if r.get(key) is not None]
 
 
 def _rate(key: str, k: int, n: int) -> dict[str, Any]:
@@ -188,6 +187,7 @@ def summarize_trigger(
     hours = (walk_nofall + walk_pre) / 3600.0
     ft_lo, ft_hi = poisson_rate_interval(ft, hours)
     onset_caught = [r for r in falls if onset.get(r["scenario"]) == "caught"]
+    everyone = falls + nofalls
     out: dict[str, Any] = {
         "trigger": trigger,
         "control_rate_hz": (falls or nofalls or [{"control_rate_hz": None}])[0]["control_rate_hz"],
@@ -225,23 +225,19 @@ def summarize_trigger(
             "peak_support_force_n_max": max((r["peak_support_force_n"] for r in falls + nofalls), default=0.0),
             "max_wheel_speed_mps": max((r["max_wheel_speed_mps"] for r in falls + nofalls), default=0.0),
             # the pose estimate against the truth over whole trials (what the triggers read; issue 11)
-            "pose_error_m_max": _max_of(falls + nofalls, "pose_error_max_m"),
-            "pose_error_m_p95": _pct(
-                [r["pose_error_max_m"] for r in falls + nofalls if r.get("pose_error_max_m") is not None], 95
-            ),
+            "pose_error_m_max": max(_present(everyone, "pose_error_max_m"), default=None),
+            "pose_error_m_p95": _pct(_present(everyone, "pose_error_max_m"), 95),
             # the worst error of a trial over that trial's whole path (>= 1 m): the odometry's drift per metre
             "pose_error_per_path_max": max(
                 (
                     r["pose_error_max_m"] / max(1.0, r["walker_path_m"])
-                    for r in falls + nofalls
+                    for r in everyone
                     if r.get("pose_error_max_m") is not None and r.get("walker_path_m") is not None
                 ),
                 default=None,
             ),
-            "heading_error_deg_max": _max_of(falls + nofalls, "heading_error_max_deg"),
-            "heading_error_deg_p95": _pct(
-                [r["heading_error_max_deg"] for r in falls + nofalls if r.get("heading_error_max_deg") is not None], 95
-            ),
+            "heading_error_deg_max": max(_present(everyone, "heading_error_max_deg"), default=None),
+            "heading_error_deg_p95": _pct(_present(everyone, "heading_error_max_deg"), 95),
             "peak_hand_force_n_max": max((r["peak_hand_force_n"] for r in falls + nofalls), default=0.0),
             # hands + rope on the walker frame; above the 80 N slip force real wheels would slide (not simulated)
             "walker_load_over_slip_trials": sum(
