@@ -76,7 +76,7 @@ from hw.cia import (  # noqa: F401  (re-exported: the adapter was their home)
     cia402_state,
 )
 from hw.e2e import E2ESender, protect
-from hw.inbox import Inbox, Latest  # noqa: F401  (Latest re-exported)
+from hw.inbox import SYNC_CREDIT_CAP, Inbox, Latest  # noqa: F401  (Latest re-exported)
 from walker_qp.errors import HardwareError
 
 logger = logging.getLogger("walker_qp.hw")
@@ -315,8 +315,9 @@ class Receiver(Inbox, can.Listener):
         fail_safe: dict[str, str] | None = None,
         own_ids: Iterable[int] = (),
         passthrough: Iterable[int] = (),
+        credit_cap: float = SYNC_CREDIT_CAP,
     ) -> None:
-        super().__init__(codec, accept, clock, max_delta, check_e2e, handlers, fail_safe, own_ids)
+        super().__init__(codec, accept, clock, max_delta, check_e2e, handlers, fail_safe, own_ids, credit_cap)
         self.passthrough = frozenset(passthrough)
 
     def on_message_received(self, msg: can.Message) -> None:

@@ -40,6 +40,7 @@ from hw.adapter import CanPort, Codec, Receiver, logger
 from hw.bus import BusLoad
 from hw.canlog import CanLog
 from hw.cia import CW_ENABLE_OPERATION, FC_SDO_RX, FC_SDO_TX, NMT_OPERATIONAL, cia402_state
+from hw.inbox import sync_credit_cap
 from hw.master import Master
 from hw.nodes import NodeConfig, load_nodes
 from hw.realtime import Pacer, demote_helpers, restore
@@ -174,6 +175,7 @@ class CanBackend(WalkerBackend):
             fail_safe=fail_safe,
             own_ids=own,
             passthrough=[FC_SDO_TX + n.node_id for n in required_nodes],
+            credit_cap=sync_credit_cap(cfg.control.stale_after_s, self.dt_s),
         )
         self.log: CanLog | None = None
         self.bus = bus

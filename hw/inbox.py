@@ -50,7 +50,8 @@ if TYPE_CHECKING:  # the adapter subclasses Inbox; only its types are needed her
 
 logger = logging.getLogger("walker_qp.hw")
 
-#: Frames a genuine SYNC-driven producer may still owe (lost, late or held-back frames released in a burst).
+#: Frames a genuine SYNC-driven producer may still owe (lost, late or held-back frames released in a burst),
+#: at least; :func:`sync_credit_cap` raises it to the SYNCs of the staleness window at fast rates.
 SYNC_CREDIT_CAP = 25.0
 #: Frames beyond the SYNC credit before a second sender is declared (a frame of the previous SYNC arriving late).
 SYNC_CREDIT_SLACK = 2.0
@@ -78,6 +79,24 @@ class Latest:
     bootups: int = 0
 
 
+def sync_credit_cap(stale_after_s: float, dt_s: float) -> float:
+    """Frames a genuine SYNC-driven producer may owe: the SYNCs of the staleness window, at least :data:`SYNC_CREDIT_CAP`.
+
+    A producer whose frames stay away longer than ``stale_after_s`` [s] is a ``stale`` stop
+    anyway; within that window it may answer every SYNC it owes in one burst when it
+    catches up.  At 1 kHz a 27 ms stall of the simulated node's process was taken for a
+    second sender with the fixed cap of 25 (issue #13 note).
+
+    Parameters
+    ----------
+    stale_after_s
+        Age beyond which a measurement is stale (``control.stale_after_s``) [s].
+    dt_s
+        Control period: one SYNC each [s].
+    """
+    return max(SYNC_CREDIT_CAP, float(math.ceil(stale_after_s / dt_s - 1e-9)) + 1.0)
+
+
 class Inbox:
     """Receive buffers of one node (the controller or the simulated walker).
 
@@ -101,6 +120,8 @@ class Inbox:
         ``signal`` is set (or that cannot be decoded) is counted ``unsafe``.
     own_ids
         Identifiers this side transmits: received, they come from another sender.
+    credit_cap
+        Frames a SYNC-driven producer may owe (:func:`sync_credit_cap`).
     """
 
     def __init__(
@@ -113,8 +134,10 @@ class Inbox:
         handlers: dict[str, Callable[[dict[str, float], float], None]] | None = None,
         fail_safe: dict[str, str] | None = None,
         own_ids: Iterable[int] = (),
+        credit_cap: float = SYNC_CREDIT_CAP,
     ) -> None:
         self.codec = codec
+        self.credit_cap = credit_cap
         self.clock = clock
         self.handlers = handlers or {}
         self.fail_safe = dict(fail_safe or {})
@@ -242,7 +265,7 @@ class Inbox:
         """A SYNC is about to go out: each SYNC-driven stream may send its next frame."""
         with self._lock:
             for b in self._synced:
-                b.credit = min(SYNC_CREDIT_CAP, b.credit + b.per_sync)
+                b.credit = min(self.credit_cap, b.credit + b.per_sync)
 
     def rebase(self) -> None:
         """Forget the credit start-up accumulated (SYNCs to nodes that were not yet operational)."""

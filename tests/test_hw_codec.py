@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from hw import e2e
 from hw.adapter import DEFAULT_DBC, STATUSWORD, Codec, Receiver, cia402_state
 from hw.bus import LOAD_WARN, SIM_CHANNEL, bus_load, frame_bits, parse_options, resolve_bus
+from hw.inbox import SYNC_CREDIT_CAP, sync_credit_cap
 from walker_qp.config import CanConfig, WalkerConfig
 from walker_qp.controller import FAULT_BITS
 from walker_qp.errors import HardwareError
@@ -276,6 +277,28 @@ def test_bursts_and_late_frames_are_not_a_second_sender_but_a_doubled_stream_is(
         stock.on_message_received(_tpdo(0.001 * i, i % 15))
         stock.on_message_received(_tpdo(0.5, 0))  # a second producer of 0x181
     assert stock.latest["Drive1_TPDO1"].second_sender >= 1
+
+
+def test_a_genuine_producer_may_owe_the_syncs_of_the_staleness_window_not_more():
+    # 1 kHz, stale after 50 ms: a node that catches up after a 40 ms stall answers 40 SYNCs at once
+    # (seen: a false masquerade stop at 27 with the fixed cap of 25); a doubled stream is still one
+    cap = sync_credit_cap(0.05, 0.001)
+    assert cap == 51.0 and sync_credit_cap(0.05, 0.005) == SYNC_CREDIT_CAP  # 200 Hz: the floor of 25
+    for credit_cap, second in ((cap, False), (SYNC_CREDIT_CAP, True)):
+        rx = Receiver(CODEC, ["Drive1_TPDO1"], lambda: 0.0, credit_cap=credit_cap)
+        for _ in range(40):
+            rx.on_sync()
+        for k in range(40):
+            rx.on_message_received(_tpdo(0.001 * k, k % 15))
+        assert (rx.latest["Drive1_TPDO1"].second_sender > 0) is second
+    stock = Receiver(CODEC, ["Drive1_TPDO1"], lambda: 0.0, check_e2e=[], credit_cap=cap)
+    n = 0
+    while stock.latest["Drive1_TPDO1"].second_sender == 0:
+        stock.on_sync()
+        stock.on_message_received(_tpdo(0.001 * n, n % 15))
+        stock.on_message_received(_tpdo(0.5, 0))  # a second producer of 0x181
+        n += 1
+    assert n == 3  # the doubled stream spends the credit at once: found at the third SYNC
 
 
 def test_a_repeated_counter_is_a_second_sender_only_with_other_content():
