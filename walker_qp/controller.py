@@ -478,10 +478,10 @@ class Controller:
                 self.dt_s,
                 fired,
                 pos,
-                self.speed.update(pose),
+                self.speed.update((x, y)),
                 math.hypot(fx, fy) if valid else math.nan,
-                np.array(vel_cmd_world),
-                np.array(force_world) if valid else None,
+                vel_cmd_world,
+                force_world if valid else None,
             )
             event = self.fall.event
             if event == "released":

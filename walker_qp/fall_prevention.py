@@ -39,6 +39,7 @@ the ramp has finished.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -71,12 +72,17 @@ class SpeedObserver:
         self.svf.reset()
         self.speed_mps = 0.0
 
-    def update(self, position_m: Array) -> float:
-        p = np.asarray(position_m[:2], dtype=float)
-        if not np.all(np.isfinite(p)):
+    def update(self, position_m: Array | Sequence[float]) -> float:
+        """The speed after this position ``(x, y, ...)`` (the last speed while it is not finite).
+
+        Read as two floats (issue #13: ``np.all(np.isfinite(...))`` of a 2-vector costs
+        microseconds a cycle); the filter gets the same two floats either way.
+        """
+        x0, x1 = float(position_m[0]), float(position_m[1])
+        if not (math.isfinite(x0) and math.isfinite(x1)):
             return self.speed_mps
-        x = self.svf.update(p)
-        self.speed_mps = math.hypot(float(x[0, 1]), float(x[1, 1]))
+        (_, v0), (_, v1) = self.svf.update((x0, x1)).tolist()
+        self.speed_mps = math.hypot(v0, v1)
         return self.speed_mps
 
 
@@ -138,7 +144,7 @@ class FallPrevention:
     def _profile(self) -> Array | None:
         return stop_profile(self.since_trigger_s, self.v0_mps, self.plant.zeta, self.plant.wn_rad_s, self.coast_s)
 
-    def _track_force_rate(self, dt_s: float, force_world_n: Array | None) -> float | None:
+    def _track_force_rate(self, dt_s: float, force_world_n: Array | Sequence[float] | None) -> float | None:
         """How fast [N/s] the user's planar force grows or turns; None when the force vector is not
         given or invalid (the filter restarts at the next valid reading).
 
@@ -150,8 +156,10 @@ class FallPrevention:
         of the relaxed handle, by the interaction model) has no direction above the sensor's noise
         and the standing patient's sway, and counts as not changing.
         """
-        f = None if force_world_n is None else np.asarray(force_world_n[:2], dtype=float)
-        if f is None or not np.all(np.isfinite(f)):
+        f0 = f1 = math.nan
+        if force_world_n is not None:  # two floats (issue #13: no numpy call on a 2-vector)
+            f0, f1 = float(force_world_n[0]), float(force_world_n[1])
+        if not (math.isfinite(f0) and math.isfinite(f1)):
             if self._force_filter is not None:
                 self._force_filter.reset()
             self.force_rate_n_s = math.nan
@@ -159,8 +167,7 @@ class FallPrevention:
         if self._force_filter is None or self._force_filter_dt != dt_s:
             self._force_filter = StateVariableFilter(self.cfg.speed_filter_bandwidth_rad_s, dt_s, 2)
             self._force_filter_dt = dt_s
-        x = self._force_filter.update(f)
-        fx, fy, rx, ry = float(x[0, 0]), float(x[1, 0]), float(x[0, 1]), float(x[1, 1])
+        (fx, rx), (fy, ry) = self._force_filter.update((f0, f1)).tolist()
         n = math.hypot(fx, fy)
         if n < self.interaction.stiffness_n_m * self.cfg.rest_speed_mps * self.cfg.hold_time_s:
             self.force_rate_n_s = 0.0
@@ -191,8 +198,8 @@ class FallPrevention:
         position_m: Array,
         speed_mps: float,
         force_n: float,
-        velocity_mps: Array | None = None,
-        force_world_n: Array | None = None,
+        velocity_mps: Array | Sequence[float] | None = None,
+        force_world_n: Array | Sequence[float] | None = None,
     ) -> TunnelState:
         """Advance one cycle.
 

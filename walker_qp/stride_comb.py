@@ -46,9 +46,11 @@ rates) differs.  The velocity filter is critically damped, discretised exactly
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 from numpy.typing import NDArray
 
 from walker_qp.config import TriggerConfig
@@ -69,12 +71,22 @@ DIRECTIONS: tuple[tuple[str, int, float], ...] = (
 PERIOD_UPDATE_S = 0.1
 
 
-def stride_comb(v: Array, lag_h: int, lag_t: float, gain: tuple[float, float] = (1.0, 1.0)) -> Array:
+def stride_comb(v: Array, lag_h: int, lag_t: float, gain: Sequence[float] = (1.0, 1.0)) -> Array:
     """``[v(t) - v(t-H)] - g [v(t-T) - v(t-T-H)]`` on a history ``v`` (oldest first, rows = samples).
 
     ``lag_h`` is ``H`` in samples, ``lag_t`` is ``T`` in samples (fractional:
     linear interpolation), both counted back from the newest row; ``gain`` is ``g``
-    per column (:func:`prediction_gain`; 1: the plain comb, bit for bit).
+    per column (:func:`prediction_gain`; 1: the plain comb, bit for bit).  The
+    array of :func:`stride_comb_floats`.
+    """
+    return np.array(stride_comb_floats(v, lag_h, lag_t, gain))
+
+
+def stride_comb_floats(v: Array, lag_h: int, lag_t: float, gain: Sequence[float] = (1.0, 1.0)) -> list[float]:
+    """:func:`stride_comb` as Python floats, one per column of ``v`` (the trigger's hot path).
+
+    Row by row in Python floats (issue #13): the same elementwise operations, in the same
+    order, as on numpy rows.
     """
     n = v.shape[0] - 1
 
@@ -88,10 +100,9 @@ def stride_comb(v: Array, lag_h: int, lag_t: float, gain: tuple[float, float] = 
         b: list[float] = v[i + 1].tolist()
         return [p + f * (q - p) for p, q in zip(a, b, strict=True)]
 
-    # row by row in Python floats (issue #13): the same elementwise operations, in the same order
     now, back = v[n].tolist(), v[n - lag_h].tolist()
     then, before = at(lag_t), at(lag_t + lag_h)
-    return np.array([(a - b) - g * (c - d) for a, b, c, d, g in zip(now, back, then, before, gain, strict=True)])
+    return [(a - b) - g * (c - d) for a, b, c, d, g in zip(now, back, then, before, gain, strict=True)]
 
 
 def prediction_gain(cross: float, e_ref: float) -> float:
@@ -111,6 +122,11 @@ def prediction_gain(cross: float, e_ref: float) -> float:
     return min(1.0, max(0.0, cross / e_ref))
 
 
+def amdf_work_size(lo: int, hi: int, window: int) -> int:
+    """Floats of the ``work`` buffer :func:`amdf_period` needs for lags ``lo..hi`` over ``window`` samples."""
+    return (hi - lo + 1) * (2 * window + 1)
+
+
 def amdf_period(lateral: Array, lo: int, hi: int, window: int, work: Array | None = None) -> float | None:
     """Stride period [samples]: the lag in ``[lo, hi]`` minimising the mean squared difference
     ``(x(s) - x(s - L))^2`` over the newest ``window`` samples of ``lateral``.
@@ -118,21 +134,35 @@ def amdf_period(lateral: Array, lo: int, hi: int, window: int, work: Array | Non
     The first local minimum within 20 % of the global one wins (a multiple of the
     period is as good a predictor; the period itself is the shortest); refined by
     a parabola through the three neighbouring lags.  None without enough history
-    or without any sway (flat).  ``work`` (``hi - lo + 1 + window`` floats) makes it
-    allocation-free: one lag at a time into a preallocated buffer, so the control loop's
-    peak memory stays a few kB (a vectorised pass over all lags held ~0.4 MB).
+    or without any sway (flat).
+
+    All lags at once (issue #13): the lagged windows are one strided view of ``lateral``, copied
+    into a (lags, window) buffer beside the newest window repeated, subtracted in one call, and
+    each row's sum of squares is ``np.vecdot`` -- numpy's dot product of each row with itself
+    (the BLAS ``ddot`` ``np.dot`` calls), so every sum is the one the per-lag loop
+    ``np.dot(d, d)`` made, bit for bit (``tests/test_stride_comb.py``).  Both operands of the
+    subtraction are contiguous and of one shape: a broadcast or strided operand would make the
+    ufunc allocate 64 kB iteration buffers per call.  ``work`` (:func:`amdf_work_size` floats,
+    ~0.26 MB for the default lags) makes it allocation-free, so the control loop allocates
+    nothing here.
     """
     n = lateral.shape[0]
     hi = min(hi, n - window - 1)  # a short history searches the lags it holds
     if hi < lo + 2:
         return None
-    x = lateral[n - window :]
+    m = hi - lo + 1
     if work is None:
-        work = np.empty(hi - lo + 1 + window)
-    e, d = work[: hi - lo + 1], work[hi - lo + 1 : hi - lo + 1 + window]
-    for j, ell in enumerate(range(lo, hi + 1)):
-        np.subtract(x, lateral[n - window - ell : n - ell], out=d)
-        e[j] = float(np.dot(d, d))
+        work = np.empty(amdf_work_size(lo, hi, window))
+    e = work[:m]
+    d = work[m : m + m * window].reshape(m, window)
+    now = work[m + m * window : m + 2 * m * window].reshape(m, window)
+    step = lateral.strides[0]
+    # row j: lateral[n - window - (lo + j) : n - (lo + j)], the window lo + j samples back
+    lagged = as_strided(lateral[n - window - lo :], shape=(m, window), strides=(-step, step), writeable=False)
+    d[...] = lagged
+    now[...] = lateral[n - window :]
+    np.subtract(now, d, out=d)
+    np.vecdot(d, d, out=e)
     best = float(e.min())
     if best <= 0.0 or float(e.max()) <= 1.2 * best:
         return None
@@ -141,24 +171,11 @@ def amdf_period(lateral: Array, lo: int, hi: int, window: int, work: Array | Non
         k += 1
     lag = float(lo + k)
     if 0 < k < e.size - 1:
-        den = e[k - 1] - 2.0 * e[k] + e[k + 1]
+        em, e0, ep = e[k - 1 : k + 2].tolist()  # Python floats: the same operations as on numpy scalars
+        den = em - 2.0 * e0 + ep
         if den > 0.0:
-            lag += 0.5 * (e[k - 1] - e[k + 1]) / den
+            lag += 0.5 * (em - ep) / den
     return lag
-
-
-class _Slot:
-    """A scalar attribute kept in a preallocated numpy array: updating it every cycle leaves no new
-    object behind (the control loop's no-growth rule, ``tests/test_hot_path.py``)."""
-
-    def __init__(self, store: str, index: int, kind: type) -> None:
-        self.store, self.index, self.kind = store, index, kind
-
-    def __get__(self, obj: object, owner: type | None = None) -> Any:
-        return self.kind(getattr(obj, self.store)[self.index])
-
-    def __set__(self, obj: object, value: float) -> None:
-        getattr(obj, self.store)[self.index] = value
 
 
 class StrideCombTrigger:
@@ -187,12 +204,6 @@ class StrideCombTrigger:
     """
 
     name = "stride_comb"
-    count = _Slot("_ints", 0, int)  # grid samples seen
-    judged = _Slot("_ints", 1, int)  # residuals computed
-    bin = _Slot("_ints", 2, int)  # the current grid interval's index (-1: none yet)
-    period_s = _Slot("_floats", 0, float)
-    var_weight = _Slot("_floats", 1, float)
-    score = _Slot("_floats", 2, float)
 
     def __init__(self, cfg: TriggerConfig, dt_s: float | None = None, gain: bool = True) -> None:
         self.cfg = cfg
@@ -212,7 +223,7 @@ class StrideCombTrigger:
         # the period search's window, or the gain's reference window (H old, one stride back, each
         # sample a change over H), behind the longest stride
         self.n_hist = max(self.window, self.gain_w + self.lag_h) + self.hi + self.lag_h + 4
-        self.work = np.empty(self.hi - self.lo + 1 + self.window)  # amdf_period's buffers
+        self.work = np.empty(amdf_work_size(self.lo, self.hi, self.window))  # amdf_period's buffers
         self.every = max(1, round(PERIOD_UPDATE_S / g))
         self.persist = max(1, round(cfg.comb_persist_s / g))
         self.gap = max(1, round(cfg.comb_innovation_gap_s / g))
@@ -227,27 +238,27 @@ class StrideCombTrigger:
 
     def reset(self) -> None:
         """Forget every filter state and the history (the period restarts from its prior)."""
-        self._ints = np.zeros(3, dtype=np.int64)
-        self._floats = np.zeros(3)
-        self.bin = -1
+        self.bin = -1  # the current grid interval's index (-1: none yet)
         self.acc = [0.0, 0.0, 0.0]  # sum of (x, y, heading) over the current grid interval (floats)
         self.acc_n = 0
         self.state = np.zeros((2, 2))  # (x, y) rows: filtered position, velocity
         self._state_flat = self.state.reshape(-1)  # a view: slice assignment into it allocates nothing
-        self.u_prev: Array | None = None
+        self.u_prev: tuple[float, float] | None = None  # the last grid sample (the hold's first input)
         self.hist = np.zeros((self.n_hist, 2))
         self.ah = np.zeros((self.n_hist, 2))  # (forward, lateral) velocity change over H, per row of hist
         self.gain = np.ones(2)  # (forward, lateral) share of the stride's prediction kept (prediction_gain)
         self.lateral = np.zeros(self.n_hist)
-        self.count = 0
+        self.count = 0  # grid samples seen
         self.period_s = 2.0 * self.cfg.sgc_step_time_s
         self.period_known = False
         self.residual = np.zeros(2)
         self.floor = np.zeros(2)  # the innovation floor under the thresholds [m/s]
-        self.res_hist = np.zeros((self.gap + 1, 2))  # the residual's last gap + 1 grid samples
-        self.judged = 0
+        # the residual's last gap + 1 grid samples, a ring of float pairs
+        self.res_hist: list[tuple[float, float]] = [(0.0, 0.0)] * (self.gap + 1)
+        self.judged = 0  # residuals computed
         self.var_weight = 0.0
         self.res_var = np.zeros(2)  # EMA of the residual's square, gap old: the gait's own prediction error
+        self._res_var = (0.0, 0.0)  # the same two floats
         self.over = {d: 0 for d, _, _ in DIRECTIONS}
         self.fired_axis = ""
         self.score = 0.0
@@ -268,78 +279,102 @@ class StrideCombTrigger:
         """Largest ``|r| / threshold`` at the newest grid sample (> 1: over a threshold)."""
         return self.score
 
-    def _grid_sample(self, z: Array, heading: float) -> bool:
-        """One grid sample: filter, heading frame, history, period, comb; True when a direction fires."""
+    def _grid_sample(self, z0: float, z1: float, heading: float) -> bool:
+        """One grid sample ``(z0, z1)``: filter, heading frame, history, period, comb; True when a direction fires.
+
+        Elementwise work in Python floats (issue #13): each is the one IEEE operation numpy's
+        elementwise call made, in the same order; the products and sums over arrays (the filter's
+        matmul, the gain's einsum, the period search's dot products) stay numpy's.
+        """
         if self.u_prev is None:
-            self.state[:, 0], self.state[:, 1] = z, 0.0
-            self.u_prev = z.copy()
+            self.state[:, 0], self.state[:, 1] = (z0, z1), 0.0
+            self.u_prev = (z0, z1)
         # state <- (Ad state')' + u_prev b0' + z b1' (first-order hold): the matmul into a buffer, the
         # rest in floats, the same operations in the same order as with numpy's outer products
         (px, py), (vx, vy) = np.matmul(self.ad, self.state.T, out=self._ad_state).tolist()
-        (u0, u1), (z0, z1) = self.u_prev.tolist(), z.tolist()
+        u0, u1 = self.u_prev
         b00, b01, b10, b11 = self._b
         vx, vy = (vx + u0 * b01) + z0 * b11, (vy + u1 * b01) + z1 * b11
         self._state_flat[:] = ((px + u0 * b00) + z0 * b10, vx, (py + u1 * b00) + z1 * b10, vy)
-        self.u_prev[:] = z
+        self.u_prev = (z0, z1)
         c, s = math.cos(heading), math.sin(heading)
         row = (c * vx + s * vy, -s * vx + c * vy)
-        if self.count < self.n_hist:
-            k = self.count
+        hist, grid = self.hist, self.grid_s
+        count = self.count
+        if count < self.n_hist:
+            k = count
         else:
-            self.hist[:-1] = self.hist[1:]
+            hist[:-1] = hist[1:]
             self.ah[:-1] = self.ah[1:]
             k = self.n_hist - 1
-        self.hist[k] = row
+        hist[k] = row
         if k >= self.lag_h:
-            fb, lb = self.hist[k - self.lag_h].tolist()
+            fb, lb = hist[k - self.lag_h].tolist()
             self.ah[k] = (row[0] - fb, row[1] - lb)
-        self.count += 1
-        h = self.hist[: min(self.count, self.n_hist)]
-        self.lateral[: h.shape[0]] = h[:, 1]  # contiguous, for the period search
-        if self.count % self.every == 0:
-            lag = amdf_period(self.lateral[: h.shape[0]], self.lo, self.hi, self.window, self.work)
+        count += 1
+        self.count = count
+        n = k + 1  # rows of history held
+        h = hist[:n]
+        if count % self.every == 0:
+            lateral = self.lateral[:n]
+            lateral[:] = h[:, 1]  # contiguous, for the period search
+            lag = amdf_period(lateral, self.lo, self.hi, self.window, self.work)
             if lag is not None:
-                self.period_s = lag * self.grid_s
+                self.period_s = lag * grid
                 self.period_known = True
-        if h.shape[0] < self.period_s / self.grid_s + self.lag_h + 2:
+        period = self.period_s / grid  # [grid samples]
+        if n < period + self.lag_h + 2:
             self.residual[:] = 0.0
             return False
         # the gain (prediction_gain): the regression of the velocity changes over the gain window, ending
         # comb_persist_s ago (the samples a decision is taken on are not in it), on the same window one
         # stride earlier
-        n = h.shape[0]
         end = n - self.persist
-        ref_end = end - round(self.period_s / self.grid_s)
-        if self.use_gain and ref_end - self.gain_w >= self.lag_h:
-            x = self.ah[end - self.gain_w : end]
-            y = self.ah[ref_end - self.gain_w : ref_end]
+        ref_end = end - round(period)
+        gw = self.gain_w
+        if self.use_gain and ref_end - gw >= self.lag_h:
+            x = self.ah[end - gw : end]
+            y = self.ah[ref_end - gw : ref_end]
             cf, cl = np.einsum("ij,ij->j", x, y).tolist()
             ef, el = np.einsum("ij,ij->j", y, y).tolist()
-            self.gain[:] = (prediction_gain(cf, ef), prediction_gain(cl, el))
+            gf, gl = prediction_gain(cf, ef), prediction_gain(cl, el)
         else:
-            self.gain[:] = 1.0
-        gf, gl = self.gain.tolist()
-        self.residual[:] = stride_comb(h, self.lag_h, self.period_s / self.grid_s, (gf, gl))  # in place
+            gf = gl = 1.0
+        self.gain[:] = (gf, gl)
+        r0, r1 = stride_comb_floats(h, self.lag_h, period, (gf, gl))
+        self.residual[:] = (r0, r1)
         # the innovation test: the comb's recent prediction error (RMS, gap old so a fall's own rise does
         # not raise it before it is judged) sets a floor of comb_innovation_sigmas x RMS under the threshold
-        old = self.res_hist[self.judged % self.res_hist.shape[0]].copy() if self.judged > self.gap else None
-        self.res_hist[self.judged % self.res_hist.shape[0]] = self.residual
-        self.judged += 1
-        if old is not None:
-            self.res_var += self.k_var * (old * old - self.res_var)
-            self.var_weight += self.k_var * (1.0 - self.var_weight)  # the EMA's bias correction (its start at 0)
+        judged = self.judged
+        ring = self.res_hist
+        slot = judged % len(ring)
+        old = ring[slot]
+        ring[slot] = (r0, r1)
+        self.judged = judged = judged + 1
+        if judged > self.gap + 1:  # ``old`` is a residual gap + 1 samples back
+            kv = self.k_var
+            o0, o1 = old
+            v0, v1 = self._res_var
+            v0, v1 = v0 + kv * (o0 * o0 - v0), v1 + kv * (o1 * o1 - v1)
+            self._res_var = (v0, v1)
+            self.res_var[:] = (v0, v1)
+            self.var_weight += kv * (1.0 - self.var_weight)  # the EMA's bias correction (its start at 0)
         # judged once the gait has shown its period and its prediction error has been measured
         if not self.judging:
             return False
-        floor = self.floor
-        np.sqrt(self.res_var / max(self.var_weight, 1e-12), out=floor)
-        floor *= self.cfg.comb_innovation_sigmas
+        v0, v1 = self._res_var
+        w = max(self.var_weight, 1e-12)
+        sigmas = self.cfg.comb_innovation_sigmas
+        f0, f1 = math.sqrt(v0 / w) * sigmas, math.sqrt(v1 / w) * sigmas  # IEEE sqrt, as numpy's
+        self.floor[:] = (f0, f1)
+        floors, res = (f0, f1), (r0, r1)
+        over, thresholds = self.over, self.thresholds
         fired, best = False, 0.0
         for name, i, sign in DIRECTIONS:
-            r = sign * float(self.residual[i]) / max(self.thresholds[name], float(floor[i]))
+            r = sign * res[i] / max(thresholds[name], floors[i])
             best = max(best, r)
-            self.over[name] = self.over[name] + 1 if r > 1.0 else 0
-            if self.over[name] >= self.persist and not fired:
+            over[name] = over[name] + 1 if r > 1.0 else 0
+            if over[name] >= self.persist and not fired:
                 fired = True
                 self.fired_axis = name
         self.score = best
@@ -362,7 +397,7 @@ class StrideCombTrigger:
             if n > 0:
                 # the interval's mean: the same divisions numpy's ``acc / n`` makes, in floats
                 ax, ay, ah = self.acc
-                fired = self._grid_sample(np.array((ax / n, ay / n)), ah / n)
+                fired = self._grid_sample(ax / n, ay / n, ah / n)
                 self.acc = [0.0, 0.0, 0.0]
                 self.acc_n = 0
             else:
