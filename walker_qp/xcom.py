@@ -38,6 +38,7 @@ crossings, and the persistence is in seconds: decisions agree across 100-1000 Hz
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -117,7 +118,7 @@ class StateVariableFilter:
     def reset(self) -> None:
         self.started = False
 
-    def update(self, u: Array) -> Array:
+    def update(self, u: Array | Sequence[float]) -> Array:
         """``x <- x Ad' + u_prev b0' + u b1'`` per channel (the first-order hold of :func:`foh`).
 
         The product ``x Ad'`` is numpy's (the same matmul, into a preallocated array), the rest Python
