@@ -50,7 +50,6 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.lib.stride_tricks import as_strided
 from numpy.typing import NDArray
 
 from walker_qp.config import TriggerConfig
@@ -156,9 +155,13 @@ def amdf_period(lateral: Array, lo: int, hi: int, window: int, work: Array | Non
     e = work[:m]
     d = work[m : m + m * window].reshape(m, window)
     now = work[m + m * window : m + 2 * m * window].reshape(m, window)
-    step = lateral.strides[0]
-    # row j: lateral[n - window - (lo + j) : n - (lo + j)], the window lo + j samples back
-    lagged = as_strided(lateral[n - window - lo :], shape=(m, window), strides=(-step, step), writeable=False)
+    lateral = np.ascontiguousarray(lateral, dtype=float)  # no copy when it already is (the trigger's)
+    step = lateral.itemsize
+    # row j: lateral[n - window - (lo + j) : n - (lo + j)], the window lo + j samples back (a view on
+    # lateral's buffer: ``np.ndarray`` on it allocates nothing, ``as_strided`` would make ~2 kB of objects)
+    lagged = np.ndarray(
+        (m, window), dtype=float, buffer=lateral, offset=(n - window - lo) * step, strides=(-step, step)
+    )
     d[...] = lagged
     now[...] = lateral[n - window :]
     np.subtract(now, d, out=d)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -76,13 +77,32 @@ def foh(a: Array, b: Array, dt_s: float) -> tuple[Array, Array, Array]:
     The input is taken as the straight line between successive samples, so a
     ramp is followed exactly at every sampling rate (a zero-order hold delays it
     by half a sample and ripples).  From the augmented system ``[x, u, u']``.
+    Memoised by the bytes of ``a``, ``b`` and ``dt_s`` (issue #13: scipy's ``expm`` of the
+    small augmented matrix took 5-15 ms here, three of them per controller built, a
+    sweep builds one per trial); each call returns fresh copies.
     """
+    a = np.ascontiguousarray(a, dtype=float)
+    b = np.ascontiguousarray(b, dtype=float)
+    ad, b0, b1 = _foh_memo(a.tobytes(), a.shape, b.tobytes(), b.shape, float(dt_s))
+    return ad.copy(), b0.copy(), b1.copy()
+
+
+@lru_cache(maxsize=64)
+def _foh_memo(
+    a_bytes: bytes, a_shape: tuple[int, ...], b_bytes: bytes, b_shape: tuple[int, ...], dt_s: float
+) -> tuple[Array, Array, Array]:
+    """:func:`foh` computed once per ``(a, b, dt_s)`` (read-only arrays: callers get copies)."""
+    a = np.frombuffer(a_bytes).reshape(a_shape)
+    b = np.frombuffer(b_bytes).reshape(b_shape)
     n, m = a.shape[0], b.shape[1]
     big = np.zeros((n + 2 * m, n + 2 * m))
     big[:n, :n], big[:n, n : n + m], big[n : n + m, n + m :] = a, b, np.eye(m)
     e = expm(big * dt_s)
     e12, e13 = e[:n, n : n + m], e[:n, n + m :] / dt_s
-    return e[:n, :n], e12 - e13, e13
+    out = (e[:n, :n].copy(), e12 - e13, e13.copy())
+    for arr in out:
+        arr.setflags(write=False)
+    return out
 
 
 def xcom(position_m: float, velocity_mps: float, omega0_rad_s: float) -> float:
