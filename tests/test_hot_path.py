@@ -178,3 +178,29 @@ def test_stride_comb_trigger_step_allocates_nothing_that_lives_on() -> None:
     assert trig.judged > 200 and trig.period_known  # grid samples judged, the period found
     assert growth <= SLACK, f"StrideCombTrigger.update keeps {growth} bytes over 3000 cycles"
     assert peak < 8192, f"StrideCombTrigger.update peaks at {peak} bytes"
+
+
+def test_foh_is_computed_once_and_hands_out_fresh_copies() -> None:
+    """``xcom.foh`` is memoised (issue #13: scipy's ``expm`` took 5-15 ms a call, three per controller
+    built): the same numbers as the discretisation itself, and a caller writing into its arrays does
+    not change what the next caller gets."""
+    from scipy.linalg import expm
+
+    from walker_qp.xcom import _foh_memo, foh
+
+    w, dt = 7.0, 0.005
+    a, b = np.array([[0.0, 1.0], [-w * w, -2.0 * w]]), np.array([[0.0], [w * w]])
+    big = np.zeros((4, 4))
+    big[:2, :2], big[:2, 2:3], big[2:3, 3:] = a, b, np.eye(1)
+    e = expm(big * dt)
+    ref = (e[:2, :2], e[:2, 2:3] - e[:2, 3:] / dt, e[:2, 3:] / dt)
+    _foh_memo.cache_clear()
+    first = foh(a, b, dt)
+    for got, want in zip(first, ref, strict=True):
+        assert got.tobytes() == want.tobytes() and got.flags.writeable
+        got[...] = np.nan  # the caller's copy only
+    again = foh(a.copy(), b.copy(), dt)
+    assert _foh_memo.cache_info().hits == 1 and _foh_memo.cache_info().misses == 1
+    for got, want in zip(again, ref, strict=True):
+        assert got.tobytes() == want.tobytes()
+    assert foh(a, b, 2 * dt)[0].tobytes() != ref[0].tobytes()  # another period: another entry

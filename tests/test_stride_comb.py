@@ -33,8 +33,6 @@ from walker_qp.triggers import TriggerInputs, make_trigger
 CFG = TriggerConfig(kind="stride_comb")
 
 
-
-
 def run(trig: StrideCombTrigger, inputs: list[TriggerInputs]) -> tuple[np.ndarray, list[tuple[float, str]]]:
     """Feed ``inputs``; the grid residuals ``(t, r_fwd, r_lat, judging)`` and the detections."""
     rows, fired, last = [], [], -1
@@ -73,6 +71,52 @@ def test_amdf_finds_the_stride_of_a_skewed_one_sided_sway():
         lag = amdf_period(vy, 60, 220, 100)
         assert lag is not None and lag * g == pytest.approx(stride, rel=0.01)
     assert amdf_period(np.zeros(600), 60, 220, 100) is None  # standing: no stride to find
+
+
+def _amdf_sums_per_lag(lateral: np.ndarray, lo: int, hi: int, window: int) -> np.ndarray:
+    """The period search's sums of squares as the per-lag loop made them before issue #13."""
+    n = lateral.shape[0]
+    x = lateral[n - window :]
+    return np.array(
+        [float(np.dot(d, d)) for d in (x - lateral[n - window - ell : n - ell] for ell in range(lo, hi + 1))]
+    )
+
+
+def test_amdf_all_lags_at_once_are_the_per_lag_sums_bit_for_bit():
+    """``amdf_period`` computes every lag's sum of squares in one ``np.vecdot`` (issue #13): each is
+    numpy's dot product of one row, the BLAS sum the per-lag ``np.dot`` made, so the lag and its
+    parabola refinement are the same float, bit for bit, on noisy sway, on a short history (the lag
+    range clipped) and with or without the trigger's preallocated buffer."""
+    from walker_qp.stride_comb import amdf_work_size
+
+    rng = np.random.default_rng(13)
+    lo, hi, window = 60, 220, 100
+    work = np.empty(amdf_work_size(lo, hi, window))
+    checked = 0
+    for n in (339, 339, 339, 250, 170):
+        t = np.arange(n) * 0.01
+        vy = 0.1 * np.sin(2.0 * np.pi * t / rng.uniform(0.7, 2.0)) + rng.normal(0.0, rng.uniform(1e-4, 3e-2), n)
+        top = min(hi, n - window - 1)
+        sums = _amdf_sums_per_lag(vy, lo, top, window)
+        for buf in (work, None):
+            lag = amdf_period(vy, lo, hi, window, buf)
+            if buf is not None:
+                assert buf[: top - lo + 1].tobytes() == sums.tobytes()  # every lag's sum, bit for bit
+            best = float(sums.min())
+            if best <= 0.0 or float(sums.max()) <= 1.2 * best:  # no sway to find
+                assert lag is None
+                continue
+            k = int(np.flatnonzero(sums <= 1.2 * best)[0])
+            while k + 1 < sums.size and sums[k + 1] < sums[k]:
+                k += 1
+            ref = float(lo + k)
+            if 0 < k < sums.size - 1:
+                den = sums[k - 1] - 2.0 * sums[k] + sums[k + 1]
+                if den > 0.0:
+                    ref += float(0.5 * (sums[k - 1] - sums[k + 1]) / den)
+            assert type(lag) is float and lag == ref  # a Python float, the same one
+            checked += 1
+    assert checked >= 8
 
 
 def test_steady_skewed_gait_stays_quiet_and_a_velocity_step_fires_at_once():
