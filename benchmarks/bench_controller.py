@@ -216,7 +216,11 @@ def trial_speed(scenario: str = "fall_S1", repeats: int = 3) -> dict[str, Any]:
 
     ``sim_us_per_cycle``: the simulator's share (plant, patient, sensors, truth: the backend's
     ``step`` and ``truth``), timed in a second run of the same trial through the same loop;
-    ``rest_us_per_cycle`` is the controller step and the loop's own bookkeeping.
+    ``rest_us_per_cycle`` is the controller step and the loop's own bookkeeping, and
+    ``step_mean_us`` / ``step_median_us`` the controller step alone in that run (its records'
+    ``step_us``): the rest minus the step mean is the loop's bookkeeping.  At 200 Hz the step's
+    mean is above the 1 kHz median: the stride comb's grid is 10 ms at every rate, so a grid
+    sample falls on every second cycle (every tenth at 1 kHz).
     """
     from sim.trials import run_trial, trial_config
     from walker_qp.loop import run_loop
@@ -236,9 +240,10 @@ def trial_speed(scenario: str = "fall_S1", repeats: int = 3) -> dict[str, Any]:
         be = _TimedBackend(InMemoryBackend(cfg, sc))
         ctl = Controller(cfg, make_solver(cfg))
         t0 = time.perf_counter()
-        run_loop(cfg, be, ctl, cycles, log=None, keep_records=True)
-        shares.append((be.sim_s, time.perf_counter() - t0))
-    sim_part, loop_wall = min(shares, key=lambda p: p[1])
+        recs, _ = run_loop(cfg, be, ctl, cycles, log=None, keep_records=True)
+        steps = np.array([r["step_us"] for r in recs])
+        shares.append((be.sim_s, time.perf_counter() - t0, float(steps.mean()), float(np.median(steps))))
+    sim_part, loop_wall, step_mean, step_median = min(shares, key=lambda p: p[1])
     return {
         "scenario": scenario,
         "sim_s": sim_s,
@@ -247,6 +252,8 @@ def trial_speed(scenario: str = "fall_S1", repeats: int = 3) -> dict[str, Any]:
         "cycles": cycles,
         "sim_us_per_cycle": sim_part / cycles * 1e6,
         "rest_us_per_cycle": (loop_wall - sim_part) / cycles * 1e6,
+        "step_mean_us": step_mean,
+        "step_median_us": step_median,
         "loadavg": os.getloadavg(),
     }
 
@@ -307,7 +314,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"  trial {t['scenario']} at 200 Hz in memory: {t['sim_s']:.2f} s simulated in {t['wall_s']:.3f} s "
             f"wall = {t['x_realtime']:.1f}x real time (one core); per cycle: simulator {t['sim_us_per_cycle']:.1f} us "
-            f"(plant, patient, sensors, truth), controller step + loop {t['rest_us_per_cycle']:.1f} us; "
+            f"(plant, patient, sensors, truth), controller step + loop {t['rest_us_per_cycle']:.1f} us "
+            f"(the step alone: mean {t['step_mean_us']:.1f}, median {t['step_median_us']:.1f} us); "
             f"load average {t['loadavg'][0]:.2f}"
         )
     return 0
