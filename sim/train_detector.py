@@ -100,7 +100,15 @@ def record_population(
         raise ValueError(f"seed {seed} is not a tuning seed {TUNING_SEEDS}: never train on validation seeds")
     path = None if cache is None else cache / f"rec_{seed}_{n_falls}_{nofall_min:g}_{rate_hz:g}.npz"
     if path is not None and path.exists():
-        return _load(path)
+        recs, commit = _load(path)
+        head = _git_commit()
+        if commit != head:
+            print(
+                f"{path.name}: recorded at commit {commit}, the work tree is {head} (delete it to re-record "
+                "if the closed loop changed since)",
+                file=sys.stderr,
+            )
+        return recs
     falls, sessions = generate_population(n_falls, seed, nofall_min)
     work = [(sc, rate_hz) for sc in falls + sessions]
     if jobs > 1:
@@ -124,13 +132,17 @@ def _save(path: Path, recs: list[dict[str, Any]]) -> None:
         arrays[f"walking_{i}"] = r["walking"]
         meta.append({k: r[k] for k in ("name", "onset", "direction", "fell_at", "dt_s")})
     arrays["meta"] = np.array(json.dumps(meta))
+    arrays["commit"] = np.array(_git_commit())
     np.savez_compressed(path, **arrays)
 
 
-def _load(path: Path) -> list[dict[str, Any]]:
+def _load(path: Path) -> tuple[list[dict[str, Any]], str]:
+    """The recordings of a cache file and the commit they were recorded at ("unknown" if not stored)."""
     with np.load(path) as z:
         meta = json.loads(str(z["meta"]))
-        return [{**m, "inputs": z[f"inputs_{i}"], "walking": z[f"walking_{i}"]} for i, m in enumerate(meta)]
+        commit = str(z["commit"]) if "commit" in z.files else "unknown"
+        recs = [{**m, "inputs": z[f"inputs_{i}"], "walking": z[f"walking_{i}"]} for i, m in enumerate(meta)]
+        return recs, commit
 
 
 _Z2 = np.zeros(2)
@@ -186,13 +198,22 @@ def replay_all(recs: list[dict[str, Any]], jobs: int = 1) -> list[Replay]:
         return list(ex.map(replay, recs, chunksize=4))
 
 
+def feature_tag() -> str:
+    """A digest of the feature list and of :class:`GridFeatures`' source: a replay cached under another
+    tag was computed by other feature code and is not reused."""
+    import inspect
+
+    text = json.dumps(FEATURES) + inspect.getsource(GridFeatures)
+    return hashlib.sha256(text.encode()).hexdigest()[:8]
+
+
 def cached_replays(
     recs: list[dict[str, Any]], jobs: int, cache: Path | None, key: tuple[int, int, float, float]
 ) -> list[Replay]:
-    """:func:`replay_all`, kept in ``cache`` beside the recordings (keyed by the feature list too)."""
+    """:func:`replay_all`, kept in ``cache`` beside the recordings (keyed by :func:`feature_tag` too)."""
     if cache is None:
         return replay_all(recs, jobs)
-    tag = hashlib.sha256(json.dumps(FEATURES).encode()).hexdigest()[:8]
+    tag = feature_tag()
     path = cache / f"rep_{key[0]}_{key[1]}_{key[2]:g}_{key[3]:g}_{tag}.npz"
     if path.exists():
         with np.load(path) as z:
@@ -334,6 +355,25 @@ def events(t: np.ndarray, over: np.ndarray) -> list[float]:
     return out
 
 
+def trial_outcome(
+    rec: dict[str, Any], rep: Replay, score: np.ndarray, threshold: float, persist: int
+) -> tuple[int, float | None]:
+    """One trial offline, one decision: (false triggers, latency of the detection [s] or None).
+
+    False: the events of a no-fall session, and those of a fall trial before its onset; the
+    detection: the first event at or after the onset and not after the patient fell (a trigger
+    held since before the onset is a false one).
+    """
+    ok = np.where(rep.warm & np.isfinite(score), score, -np.inf)
+    ev = events(rep.t, runmin(ok, persist) > threshold)
+    onset = rec["onset"]
+    if math.isnan(onset):
+        return len(ev), None
+    fell = rec["fell_at"]
+    hit = [e for e in ev if e >= onset and (math.isnan(fell) or e <= fell)]
+    return sum(1 for e in ev if e < onset), (hit[0] - onset if hit else None)
+
+
 def figures(
     recs: list[dict[str, Any]], reps: list[Replay], scores: list[np.ndarray], threshold: float, persist: int
 ) -> dict[str, Any]:
@@ -341,21 +381,15 @@ def figures(
     hours = sum(float(r["walking"][: _onset_index(r)].sum()) * r["dt_s"] for r in recs) / 3600.0
     false, lat, det, n = 0, [], {}, {}  # type: tuple[int, list[float], dict[str, int], dict[str, int]]
     for r, rep, s in zip(recs, reps, scores, strict=True):
-        ok = np.where(rep.warm & np.isfinite(s), s, -np.inf)
-        ev = events(rep.t, runmin(ok, persist) > threshold)
-        onset = r["onset"]
-        if math.isnan(onset):
-            false += len(ev)
+        f, latency = trial_outcome(r, rep, s, threshold, persist)
+        false += f
+        if math.isnan(r["onset"]):
             continue
-        false += sum(1 for e in ev if e < onset)
         d = r["direction"]
         n[d] = n.get(d, 0) + 1
-        fell = r["fell_at"]
-        # the first event at or after the onset (a trigger held since before the onset is a false one)
-        hit = [e for e in ev if e >= onset and (math.isnan(fell) or e <= fell)]
-        if hit:
+        if latency is not None:
             det[d] = det.get(d, 0) + 1
-            lat.append(hit[0] - onset)
+            lat.append(latency)
     falls = sum(n.values())
     return {
         "walking_h": round(hours, 3),
@@ -368,6 +402,37 @@ def figures(
         "latency_s_p50": round(float(np.percentile(lat, 50)), 3) if lat else None,
         "latency_s_p95": round(float(np.percentile(lat, 95)), 3) if lat else None,
     }
+
+
+def rate_agreement(
+    groups: dict[float, tuple[list[dict[str, Any]], list[Replay], list[np.ndarray]]], threshold: float, persist: int
+) -> dict[str, Any]:
+    """The same decision at every rate: over the trials recorded at all of ``groups``' rates, a fall
+    detected at all or at none, a trial with a false trigger at all or at none (counted apart)."""
+    out: dict[str, dict[str, tuple[bool, bool]]] = {}
+    for rate, (recs, reps, scores) in groups.items():
+        out[f"{rate:g}"] = {
+            r["name"]: ((o := trial_outcome(r, rep, s, threshold, persist))[1] is not None, o[0] > 0)
+            for r, rep, s in zip(recs, reps, scores, strict=True)
+        }
+    names = set.intersection(*(set(v) for v in out.values())) if out else set()
+    falls = sorted(n for n in names if not math.isnan(_onset_of(groups, n)))
+    same_det = sum(1 for n in falls if len({v[n][0] for v in out.values()}) == 1)
+    same_false = sum(1 for n in names if len({v[n][1] for v in out.values()}) == 1)
+    return {
+        "rates_hz": sorted(groups),
+        "falls_same_detection": f"{same_det}/{len(falls)}",
+        "trials_same_false_trigger": f"{same_false}/{len(names)}",
+        "falls_differing": [n for n in falls if len({v[n][0] for v in out.values()}) != 1],
+    }
+
+
+def _onset_of(groups: dict[float, tuple[list[dict[str, Any]], list[Replay], list[np.ndarray]]], name: str) -> float:
+    for recs, _, _ in groups.values():
+        for r in recs:
+            if r["name"] == name:
+                return float(r["onset"])
+    return math.nan
 
 
 def _onset_index(rec: dict[str, Any]) -> int:
@@ -418,14 +483,23 @@ def _git_commit() -> str:
         return "unknown"
 
 
+Group = tuple[int, float]  # (tuning seed, control rate [Hz]) of one population's recordings
+
+
 def main(argv: list[str] | None = None) -> int:
     from sim.subjects import TUNING_SEEDS
 
     p = argparse.ArgumentParser(prog="python -m sim.train_detector", description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, nargs="*", default=list(TUNING_SEEDS), help="tuning seeds (>= 2)")
     p.add_argument("--population", type=int, default=100, help="fall trials per tuning seed")
-    p.add_argument("--nofall-min", type=float, default=60.0, help="minutes of no-fall walking per tuning seed")
-    p.add_argument("--rate-hz", type=float, default=100.0, help="control rate of the recordings (the noisiest)")
+    p.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0], help="control rates recorded [Hz]")
+    p.add_argument(
+        "--nofall-min",
+        type=float,
+        nargs="+",
+        default=[60.0],
+        help="minutes of no-fall walking per tuning seed: one value, or one per rate",
+    )
     p.add_argument("--label-s", type=float, default=0.3, help="a fall sample: onset to onset + this [s]")
     p.add_argument("--neg-every", type=int, default=10, help="keep every n-th walking sample (weight n)")
     p.add_argument("--model", choices=("gbt", "logistic"), default="gbt")
@@ -443,13 +517,15 @@ def main(argv: list[str] | None = None) -> int:
     if len(args.seeds) < 2:
         print("need at least two tuning seeds (the decision is chosen out of fold)", file=sys.stderr)
         return 2
-    by_seed = {
-        s: record_population(s, args.population, args.nofall_min, args.rate_hz, args.jobs, args.cache)
-        for s in args.seeds
-    }
+    if len(args.nofall_min) not in (1, len(args.rates)):
+        print("--nofall-min: one value, or one per rate", file=sys.stderr)
+        return 2
+    minutes = args.nofall_min * len(args.rates) if len(args.nofall_min) == 1 else args.nofall_min
+    nofall = dict(zip(args.rates, minutes, strict=True))
+    groups: list[Group] = [(s, r) for s in args.seeds for r in args.rates]
+    recs = {g: record_population(g[0], args.population, nofall[g[1]], g[1], args.jobs, args.cache) for g in groups}
     reps = {
-        s: cached_replays(recs, args.jobs, args.cache, (s, args.population, args.nofall_min, args.rate_hz))
-        for s, recs in by_seed.items()
+        g: cached_replays(recs[g], args.jobs, args.cache, (g[0], args.population, nofall[g[1]], g[1])) for g in groups
     }
     params = {
         "n_estimators": args.trees,
@@ -459,20 +535,26 @@ def main(argv: list[str] | None = None) -> int:
         "l2_regularization": 1.0,
         "C": 1.0,
     }
-    # out of fold: each seed scored by a model fitted on the others
-    oof: dict[int, list[np.ndarray]] = {}
+    # out of fold: each seed (at every rate) scored by a model fitted on the other seeds (at every rate)
+    oof: dict[Group, list[np.ndarray]] = {}
     for s in args.seeds:
-        rest = [q for q in args.seeds if q != s]
+        rest = [g for g in groups if g[0] != s]
         x, y, w = training_set(
-            [r for q in rest for r in by_seed[q]], [r for q in rest for r in reps[q]], args.label_s, args.neg_every
+            [r for g in rest for r in recs[g]], [r for g in rest for r in reps[g]], args.label_s, args.neg_every
         )
         ens = TreeEnsemble(_with_decision(fit_model(x, y, w, args.model, params), 0.0, 1))
-        oof[s] = [ens.scores(rep.x) for rep in reps[s]]
-    all_recs = [r for s in args.seeds for r in by_seed[s]]
-    all_reps = [r for s in args.seeds for r in reps[s]]
-    all_oof = [sc for s in args.seeds for sc in oof[s]]
+        for g in groups:
+            if g[0] == s:
+                oof[g] = [ens.scores(rep.x) for rep in reps[g]]
+
+    def pooled(keep: list[Group]) -> tuple[list[dict[str, Any]], list[Replay], list[np.ndarray]]:
+        return [r for g in keep for r in recs[g]], [r for g in keep for r in reps[g]], [c for g in keep for c in oof[g]]
+
+    all_recs, all_reps, all_oof = pooled(groups)
     th, persist, fig = choose_decision(all_recs, all_reps, all_oof, args.budget_per_hour, PERSISTS)
-    per_seed = {str(s): figures(by_seed[s], reps[s], oof[s], th, persist) for s in args.seeds}
+    per_seed = {str(s): figures(*pooled([g for g in groups if g[0] == s]), th, persist) for s in args.seeds}
+    per_rate = {f"{r:g}": figures(*pooled([g for g in groups if g[1] == r]), th, persist) for r in args.rates}
+    agreement = rate_agreement({r: pooled([g for g in groups if g[1] == r]) for r in args.rates}, th, persist)
     tradeoff = []  # what a looser budget would buy (out of fold, tuning)
     for budget in sorted({*TRADEOFF_BUDGETS, args.budget_per_hour}):
         try:
@@ -492,20 +574,24 @@ def main(argv: list[str] | None = None) -> int:
         **model,
         "provenance": {
             "seeds": args.seeds,
-            "rate_hz": args.rate_hz,
+            "rates_hz": args.rates,
             "fall_trials_per_seed": args.population,
-            "nofall_min_per_seed": args.nofall_min,
+            "nofall_min_per_seed": {f"{r:g}": m for r, m in nofall.items()},
+            "features": f"point samples on the comb's grid (walker_qp.learned.GridFeatures, tag {feature_tag()})",
             "label": f"fall: onset to onset + {args.label_s} s (before the patient fell); walking: before the onset "
             "and every no-fall session; judged grid samples only; mirrored left-right",
             "neg_every": args.neg_every,
             "params": {k: v for k, v in params.items() if (k == "C") == (args.model == "logistic")},
-            "decision": f"threshold and persist chosen on leave-one-seed-out scores for <= {args.budget_per_hour} "
-            "false triggers per hour of tuning walking, most tuning falls detected",
+            "decision": f"threshold and persist chosen on leave-one-seed-out scores (every rate of a seed held out "
+            f"together) for <= {args.budget_per_hour} false triggers per hour of tuning walking (all rates pooled), "
+            "most tuning falls detected",
             "fit_date_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "commit": _git_commit(),
             "training_samples": int(x.shape[0]),
             "tuning_out_of_fold": fig,
             "tuning_out_of_fold_per_seed": per_seed,
+            "tuning_out_of_fold_per_rate": per_rate,
+            "tuning_out_of_fold_rate_agreement": agreement,
             "tuning_in_sample": in_sample,
             "tuning_out_of_fold_tradeoff": tradeoff,
         },
@@ -514,17 +600,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text + "\n", encoding="utf-8")
+    summary = {k: out["provenance"][k] for k in ("tuning_out_of_fold", "tuning_out_of_fold_per_seed")}
+    summary.update(
+        {k: out["provenance"][k] for k in ("tuning_out_of_fold_per_rate", "tuning_out_of_fold_rate_agreement")}
+    )
     print(
         json.dumps(
-            {
-                "threshold": th,
-                "persist": persist,
-                "out_of_fold": fig,
-                "per_seed": per_seed,
-                "in_sample": in_sample,
-                "tradeoff": tradeoff,
-            },
-            indent=1,
+            {"threshold": th, "persist": persist, **summary, "in_sample": in_sample, "tradeoff": tradeoff}, indent=1
         )
     )
     return 0

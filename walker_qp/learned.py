@@ -100,6 +100,7 @@ LATERAL_ODD: tuple[str, ...] = (
 LONG_WINDOW_S = 0.5
 #: RMS floor of the z ratios [m/s]: about the filtered velocity's noise at 100 Hz (0.013 m/s).
 Z_FLOOR_MPS = 0.01
+_NAN2 = np.full(2, math.nan)
 #: Thresholds handed to the inner stride comb: out of reach, it only computes (never fires).
 _OUT_OF_REACH_MPS = 10.0
 
@@ -129,6 +130,10 @@ class GridFeatures:
         self.comb = StrideCombTrigger(quiet, gain=False)
         self.lag_h = self.comb.lag_h
         self.lag_long = max(1, round(LONG_WINDOW_S / self.comb.grid_s))
+        from walker_qp.triggers import TriggerInputs  # here: walker_qp.triggers imports this module
+
+        # what the inner comb is handed for a cycle that is not its interval's point sample: the time only
+        self._skip = TriggerInputs(0.0, 0.0, _NAN2, _NAN2, _NAN2, 0.0, 0.0, torso_reading_m=_NAN2)
         self.reset()
 
     def reset(self) -> None:
@@ -137,8 +142,8 @@ class GridFeatures:
         self.x = np.zeros(len(FEATURES))
         self.t_s = math.nan
         self._bin = -1
-        self._acc = [0.0, 0.0, 0.0, 0.0, 0.0]  # d_fwd, d_lat, u_fwd, u_lat, u_yaw summed over the interval
-        self._acc_n = 0
+        self._taken = -1  # the grid interval whose point sample the comb has (-1: none)
+        self._point = (math.nan, math.nan, math.nan, math.nan, math.nan)  # d_fwd, d_lat, u_fwd, u_lat, u_yaw
         self._d_hist = np.zeros((self.lag_h + 1, 4))  # d, u_fwd, u_yaw of the last lag_h + 1 samples (a ring)
 
     @property
@@ -148,18 +153,15 @@ class GridFeatures:
         return c.count * c.grid_s >= c.cfg.comb_warmup_s and c.count > self.lag_h
 
     def update(self, inp: TriggerInputs) -> bool:
-        """One control cycle; True when a new grid sample's feature row is in :attr:`x`."""
+        """One control cycle; True when a new grid sample's feature row is in :attr:`x`.
+
+        Only the first valid cycle of each grid interval is evidence (a *point sample*, see the
+        module docstring): the inner comb is handed the others with their reading invalid, which
+        it leaves out of its interval mean, so its mean is that one reading at every rate.
+        """
         comb = self.comb
         before = comb.count
-        comb.update(inp)
         b = math.floor(float(inp.t_s) / comb.grid_s + 1e-9)
-        new = comb.count != before
-        if new:
-            self._row(float(inp.t_s))
-        if b != self._bin:
-            self._acc = [0.0, 0.0, 0.0, 0.0, 0.0]
-            self._acc_n = 0
-            self._bin = b
         reading = inp.torso_reading_m if inp.torso_reading_m is not None else inp.position_m
         heading = inp.walker_heading_rad if inp.walker_heading_rad is not None else inp.heading_rad
         rx, ry = (float(v) for v in np.asarray(reading, dtype=float).reshape(-1)[:2])
@@ -167,26 +169,33 @@ class GridFeatures:
         wx, wy = (0.0, 0.0) if walker is None else (float(v) for v in np.asarray(walker, dtype=float).reshape(-1)[:2])
         u = [float(v) for v in inp.walker_velocity_mps]
         vals = (rx, ry, wx, wy, float(heading), *u)
-        if all(map(math.isfinite, vals)):  # the comb's own rule: an invalid reading is no evidence
+        # the comb's own rule: an invalid reading (or heading, odometry, twist) is no evidence
+        take = b != self._taken and all(map(math.isfinite, vals))
+        if take:
+            comb.update(inp)
+        else:  # the interval's sample is taken (or this cycle is invalid): the comb only sees the time
+            skip = self._skip
+            skip.t_s, skip.dt_s = inp.t_s, inp.dt_s
+            comb.update(skip)
+        new = comb.count != before
+        if new:
+            self._row(float(inp.t_s))
+        if b != self._bin:
+            self._point = (math.nan, math.nan, math.nan, math.nan, math.nan)
+            self._bin = b
+        if take:
+            self._taken = b
             c, s = math.cos(heading), math.sin(heading)
             dx, dy = rx - wx, ry - wy
-            acc = self._acc
-            acc[0] += c * dx + s * dy
-            acc[1] += -s * dx + c * dy
-            acc[2] += u[0]
-            acc[3] += u[1]
-            acc[4] += u[2]
-            self._acc_n += 1
+            self._point = (c * dx + s * dy, -s * dx + c * dy, u[0], u[1], u[2])
         return new
 
     def _row(self, t_s: float) -> None:
-        comb, n = self.comb, self._acc_n
+        comb = self.comb
         self.t_s = t_s
         x = self.x
-        if n > 0:
-            d_fwd, d_lat, u0, u1, u2 = (a / n for a in self._acc)
-        else:  # the comb made a sample, so its interval had a valid reading; defensive only
-            d_fwd = d_lat = u0 = u1 = u2 = math.nan
+        # the point sample of the interval the comb has just completed (it had a valid reading)
+        d_fwd, d_lat, u0, u1, u2 = self._point
         k = comb.count - 1  # this sample's index
         ring = self._d_hist
         ring[k % ring.shape[0]] = (d_fwd, d_lat, u0, u2)
