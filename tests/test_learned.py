@@ -293,6 +293,29 @@ def test_the_feature_pipeline_is_rate_independent_for_a_lateral_stumble():
         assert at < t100 <= at + 0.25
 
 
+@pytest.mark.parametrize("session", [0, 1])
+def test_the_features_carry_the_same_noise_at_100_and_1000_hz_on_tuning_sessions(session):
+    """The noise-bearing features (the comb residual and its RMS, the model's most-used inputs) on the
+    first 30 s of a tuning session (seed 101, tunnel off) at 1000 Hz against 100 Hz: the medians of
+    ``|r_lat|`` and ``rms_lat`` at 1000 Hz are at least 0.62 of those at 100 Hz (measured with the
+    point samples: 0.81 / 0.73 on the speed-changes session, 0.79 / 0.79 on the turns).  With the
+    grid mean of the readings (ten at 1000 Hz, one at 100 Hz) they were 0.38 / 0.36 and 0.47 / 0.51:
+    the same walk looked a third less noisy to the model at 1000 Hz.  What remains below 1 is the
+    closed loop itself (the commanded velocity in the reading is smoother at 1000 Hz)."""
+    from sim.subjects import generate_population
+
+    _, sessions = generate_population(0, 101, 3.0)
+    sc = replace(sessions[session], duration_s=30.0)
+    med = {}
+    for rate in (100.0, 1000.0):
+        rep = replay(record((sc, rate)))
+        x = rep.x[rep.warm]
+        assert x.shape[0] > 2000  # 10 ms samples of the judged walk
+        med[rate] = [float(np.median(np.abs(x[:, FEATURES.index(f)]))) for f in ("r_lat", "rms_lat")]
+    ratios = [a / b for a, b in zip(med[1000.0], med[100.0], strict=True)]
+    assert min(ratios) >= 0.62 and max(ratios) <= 1.2, (sc.name, ratios, med)
+
+
 def test_nan_and_invalid_inputs_never_trigger_and_never_crash():
     trig = LearnedTrigger(CFG, 0.01)
     inputs = synthetic_gait(100.0, 20.0)

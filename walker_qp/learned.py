@@ -1,10 +1,15 @@
 """Learned fall trigger (``trigger.kind = "learned"``, issue 11): a small classifier on the stride comb's grid.
 
 The features are physical quantities the stride comb (:mod:`walker_qp.stride_comb`) already
-computes, or the same kind of quantity, on its own 10 ms grid (``comb_grid_s``; the
-control-rate readings averaged over each interval, so every feature is the same system at
-100-1000 Hz and only the readings' noise differs), all in the walker's heading frame
-(forward, lateral):
+computes, or the same kind of quantity, on its own 10 ms grid (``comb_grid_s``), all in the
+walker's heading frame (forward, lateral).  Each grid interval contributes one *point sample*:
+its first valid control cycle's reading, odometry and twist (at 100 Hz the interval's only
+cycle; at 1000 Hz the first of ten, at the same instant).  So the features are the same
+system with the same sensor noise at every rate from 100 to 1000 Hz: the grid *mean* of the
+stride comb has the noise of one reading at 100 Hz and of ten averaged at 1000 Hz (a third),
+and a classifier keyed on the noise level (the residual's RMS is one of its inputs) then
+decides differently at the two rates (issue 11: 0.77 vs 0.61 of the validation falls, the
+model fitted at 100 Hz).  The features:
 
 * the comb residual ``r`` [m/s] (the torso's velocity change over ``H`` minus the same
   change one stride earlier), and ``r`` over its own recent RMS (the innovation test's
@@ -12,7 +17,10 @@ control-rate readings averaged over each interval, so every feature is the same 
 * the torso's velocity [m/s] and its change over ``H`` (``comb_window_s``) [m/s];
 * the reading relative to the walker, ``d = reading - p_walker = F/K + (b/K) v_walker``
   [m] (section 5.2), and its change over ``H`` [m];
-* the torso's velocity change over a step, :data:`LONG_WINDOW_S` [m/s] (a voluntary change is slow);
+* the torso's velocity change over a step, :data:`LONG_WINDOW_S` [m/s] (a voluntary change is slow),
+  over the ``H`` before the last ``H`` (``dvp``: a fall accelerates, the gait's first-order start or
+  stop decelerates, its change over the second window smaller than over the first) and over
+  :data:`SHORT_WINDOW_S` (``dvs``: a stumble's velocity step) [m/s];
 * the walker's commanded twist (forward, lateral, ``l'`` x yaw rate) [m/s] and the change of its
   forward and yaw parts over ``H`` [m/s];
 * the stride period [s], whether the comb is judging (period known, warmed up), the comb
@@ -28,9 +36,10 @@ provenance: tuning seeds, features, fit date, tuning figures).  The run time is 
 only: each tree is walked to its leaf, the leaves' values summed into a log-odds
 score.  A fall is declared when the score exceeds the model file's ``threshold`` for
 ``persist`` consecutive grid samples; both were chosen on the tuning population for a
-stated false-alarm budget (the model file says which).  Invalid inputs (a NaN reading:
-the force is invalid) are left out of the grid mean, as in the stride comb; a feature
-row that is not finite is never a fall and resets the persistence.
+stated false-alarm budget (the model file says which).  An invalid cycle (a NaN reading:
+the force is invalid; a NaN heading, odometry or twist) is no sample, as in the stride comb:
+the interval's next valid cycle is its point sample; a feature row that is not finite is
+never a fall and resets the persistence.
 """
 
 from __future__ import annotations
@@ -82,6 +91,10 @@ FEATURES: tuple[str, ...] = (
     "dvl_lat",
     "du_fwd",
     "du_yaw",
+    "dvp_fwd",
+    "dvp_lat",
+    "dvs_fwd",
+    "dvs_lat",
 )
 #: Features whose sign flips when the scene is mirrored left-right (the training's augmentation).
 LATERAL_ODD: tuple[str, ...] = (
@@ -95,9 +108,14 @@ LATERAL_ODD: tuple[str, ...] = (
     "u_yaw",
     "dvl_lat",
     "du_yaw",
+    "dvp_lat",
+    "dvs_lat",
 )
 #: The longer window of ``dvl`` (the torso's velocity change over a step) [s].
 LONG_WINDOW_S = 0.5
+#: The short window of ``dvs`` [s]: the comb's persistence (five grid samples); a stumble's velocity
+#: step shows in it, a voluntary change (the gait's first-order lag of 0.6 s) hardly.
+SHORT_WINDOW_S = 0.05
 #: RMS floor of the z ratios [m/s]: about the filtered velocity's noise at 100 Hz (0.013 m/s).
 Z_FLOOR_MPS = 0.01
 _NAN2 = np.full(2, math.nan)
@@ -130,6 +148,7 @@ class GridFeatures:
         self.comb = StrideCombTrigger(quiet, gain=False)
         self.lag_h = self.comb.lag_h
         self.lag_long = max(1, round(LONG_WINDOW_S / self.comb.grid_s))
+        self.lag_short = max(1, round(SHORT_WINDOW_S / self.comb.grid_s))
         from walker_qp.triggers import TriggerInputs  # here: walker_qp.triggers imports this module
 
         # what the inner comb is handed for a cycle that is not its interval's point sample: the time only
@@ -205,6 +224,8 @@ class GridFeatures:
         v_now = h[m - 1]
         v_back = h[m - 1 - self.lag_h] if m > self.lag_h else h[0]
         v_long = h[m - 1 - self.lag_long] if m > self.lag_long else h[0]
+        v_back2 = h[m - 1 - 2 * self.lag_h] if m > 2 * self.lag_h else h[0]
+        v_short = h[m - 1 - self.lag_short] if m > self.lag_short else h[0]
         w = comb.var_weight
         rms = np.sqrt(comb.res_var / w) if w > 0.0 else np.zeros(2)
         r = comb.residual
@@ -221,6 +242,8 @@ class GridFeatures:
         x[18], x[19] = rms[0], rms[1]
         x[20], x[21] = v_now[0] - v_long[0], v_now[1] - v_long[1]
         x[22], x[23] = u0 - old[2], u2 - old[3]
+        x[24], x[25] = v_back[0] - v_back2[0], v_back[1] - v_back2[1]
+        x[26], x[27] = v_now[0] - v_short[0], v_now[1] - v_short[1]
 
 
 class TreeEnsemble:
