@@ -4,8 +4,10 @@
 
 1. :func:`record` -- every trial of the tuning population (``sim.subjects.TUNING_SEEDS``;
    validation seeds are refused) is run closed loop with the tunnel off (``trigger.kind =
-   "none"``: until a first trigger the loop is the same with any trigger) and the
-   controller's own trigger inputs of every cycle are recorded (cached as ``.npz``).
+   "none"``: until a first trigger the loop is the same with any trigger) at each control
+   rate of ``--rates`` (100 and 1000 Hz by default: the closed loop differs a little with
+   the rate, and the model must decide the same at every rate), and the controller's own
+   trigger inputs of every cycle are recorded (cached as ``.npz``, with the commit).
 2. :func:`replay` -- the recordings are fed to :class:`walker_qp.learned.GridFeatures`,
    the run-time feature code itself, so training and run time see the same features.
 3. :func:`labels` -- a grid sample is a *fall* (1) from the onset to ``onset + --label-s``
@@ -14,8 +16,10 @@
 4. :func:`fit_model` -- a gradient-boosted ensemble of shallow trees (scikit-learn, in this
    script only; or ``--model logistic``), the scene mirrored left-right as augmentation.
 5. :func:`choose_decision` -- the threshold and the persistence (grid samples) are chosen on
-   *out-of-fold* scores (leave one tuning seed out) so that the false triggers over the
-   tuning walking stay within ``--budget-per-hour``, maximising the tuning falls detected.
+   *out-of-fold* scores (leave one tuning seed out, at every rate together) so that the false
+   triggers over the tuning walking (every rate pooled) stay within ``--budget-per-hour``,
+   maximising the tuning falls detected; the out-of-fold figures per rate and the agreement
+   of the rates' decisions (:func:`rate_agreement`) are reported beside them.
 6. The model is refitted on every tuning seed and written as JSON with its provenance
    (seeds, rates, features, fit date, the out-of-fold tuning figures): figures from the
    tuning set, not results.  Validation is ``python -m sim.evaluate --trigger learned``.

@@ -17,10 +17,7 @@ model fitted at 100 Hz).  The features:
 * the torso's velocity [m/s] and its change over ``H`` (``comb_window_s``) [m/s];
 * the reading relative to the walker, ``d = reading - p_walker = F/K + (b/K) v_walker``
   [m] (section 5.2), and its change over ``H`` [m];
-* the torso's velocity change over a step, :data:`LONG_WINDOW_S` [m/s] (a voluntary change is slow),
-  over the ``H`` before the last ``H`` (``dvp``: a fall accelerates, the gait's first-order start or
-  stop decelerates, its change over the second window smaller than over the first) and over
-  :data:`SHORT_WINDOW_S` (``dvs``: a stumble's velocity step) [m/s];
+* the torso's velocity change over a step, :data:`LONG_WINDOW_S` [m/s] (a voluntary change is slow);
 * the walker's commanded twist (forward, lateral, ``l'`` x yaw rate) [m/s] and the change of its
   forward and yaw parts over ``H`` [m/s];
 * the stride period [s], whether the comb is judging (period known, warmed up), the comb
@@ -91,10 +88,6 @@ FEATURES: tuple[str, ...] = (
     "dvl_lat",
     "du_fwd",
     "du_yaw",
-    "dvp_fwd",
-    "dvp_lat",
-    "dvs_fwd",
-    "dvs_lat",
 )
 #: Features whose sign flips when the scene is mirrored left-right (the training's augmentation).
 LATERAL_ODD: tuple[str, ...] = (
@@ -108,14 +101,9 @@ LATERAL_ODD: tuple[str, ...] = (
     "u_yaw",
     "dvl_lat",
     "du_yaw",
-    "dvp_lat",
-    "dvs_lat",
 )
 #: The longer window of ``dvl`` (the torso's velocity change over a step) [s].
 LONG_WINDOW_S = 0.5
-#: The short window of ``dvs`` [s]: the comb's persistence (five grid samples); a stumble's velocity
-#: step shows in it, a voluntary change (the gait's first-order lag of 0.6 s) hardly.
-SHORT_WINDOW_S = 0.05
 #: RMS floor of the z ratios [m/s]: about the filtered velocity's noise at 100 Hz (0.013 m/s).
 Z_FLOOR_MPS = 0.01
 _NAN2 = np.full(2, math.nan)
@@ -148,7 +136,6 @@ class GridFeatures:
         self.comb = StrideCombTrigger(quiet, gain=False)
         self.lag_h = self.comb.lag_h
         self.lag_long = max(1, round(LONG_WINDOW_S / self.comb.grid_s))
-        self.lag_short = max(1, round(SHORT_WINDOW_S / self.comb.grid_s))
         from walker_qp.triggers import TriggerInputs  # here: walker_qp.triggers imports this module
 
         # what the inner comb is handed for a cycle that is not its interval's point sample: the time only
@@ -224,8 +211,6 @@ class GridFeatures:
         v_now = h[m - 1]
         v_back = h[m - 1 - self.lag_h] if m > self.lag_h else h[0]
         v_long = h[m - 1 - self.lag_long] if m > self.lag_long else h[0]
-        v_back2 = h[m - 1 - 2 * self.lag_h] if m > 2 * self.lag_h else h[0]
-        v_short = h[m - 1 - self.lag_short] if m > self.lag_short else h[0]
         w = comb.var_weight
         rms = np.sqrt(comb.res_var / w) if w > 0.0 else np.zeros(2)
         r = comb.residual
@@ -242,8 +227,6 @@ class GridFeatures:
         x[18], x[19] = rms[0], rms[1]
         x[20], x[21] = v_now[0] - v_long[0], v_now[1] - v_long[1]
         x[22], x[23] = u0 - old[2], u2 - old[3]
-        x[24], x[25] = v_back[0] - v_back2[0], v_back[1] - v_back2[1]
-        x[26], x[27] = v_now[0] - v_short[0], v_now[1] - v_short[1]
 
 
 class TreeEnsemble:
