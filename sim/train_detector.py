@@ -504,6 +504,13 @@ def main(argv: list[str] | None = None) -> int:
         default=[60.0],
         help="minutes of no-fall walking per tuning seed: one value, or one per rate",
     )
+    p.add_argument(
+        "--rate-seeds",
+        action="append",
+        default=[],
+        metavar="RATE=SEED,SEED",
+        help="record this rate on these seeds only (default: every seed at every rate)",
+    )
     p.add_argument("--label-s", type=float, default=0.3, help="a fall sample: onset to onset + this [s]")
     p.add_argument("--neg-every", type=int, default=10, help="keep every n-th walking sample (weight n)")
     p.add_argument("--model", choices=("gbt", "logistic"), default="gbt")
@@ -526,7 +533,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     minutes = args.nofall_min * len(args.rates) if len(args.nofall_min) == 1 else args.nofall_min
     nofall = dict(zip(args.rates, minutes, strict=True))
-    groups: list[Group] = [(s, r) for s in args.seeds for r in args.rates]
+    only: dict[float, set[int]] = {}
+    for spec in args.rate_seeds:
+        rate_s, _, seeds_s = spec.partition("=")
+        only[float(rate_s)] = {int(v) for v in seeds_s.split(",") if v}
+    if not set(only) <= set(args.rates) or any(not v <= set(args.seeds) for v in only.values()):
+        print("--rate-seeds: a rate of --rates and seeds of --seeds", file=sys.stderr)
+        return 2
+    groups: list[Group] = [(s, r) for s in args.seeds for r in args.rates if s in only.get(r, {s})]
     recs = {g: record_population(g[0], args.population, nofall[g[1]], g[1], args.jobs, args.cache) for g in groups}
     reps = {
         g: cached_replays(recs[g], args.jobs, args.cache, (g[0], args.population, nofall[g[1]], g[1])) for g in groups
@@ -558,6 +572,7 @@ def main(argv: list[str] | None = None) -> int:
     th, persist, fig = choose_decision(all_recs, all_reps, all_oof, args.budget_per_hour, PERSISTS)
     per_seed = {str(s): figures(*pooled([g for g in groups if g[0] == s]), th, persist) for s in args.seeds}
     per_rate = {f"{r:g}": figures(*pooled([g for g in groups if g[1] == r]), th, persist) for r in args.rates}
+    per_group = {f"{g[0]} at {g[1]:g} Hz": figures(*pooled([g]), th, persist) for g in groups}
     agreement = rate_agreement({r: pooled([g for g in groups if g[1] == r]) for r in args.rates}, th, persist)
     tradeoff = []  # what a looser budget would buy (out of fold, tuning)
     for budget in sorted({*TRADEOFF_BUDGETS, args.budget_per_hour}):
@@ -579,6 +594,7 @@ def main(argv: list[str] | None = None) -> int:
         "provenance": {
             "seeds": args.seeds,
             "rates_hz": args.rates,
+            "seeds_per_rate": {f"{r:g}": sorted(s for s, q in groups if q == r) for r in args.rates},
             "fall_trials_per_seed": args.population,
             "nofall_min_per_seed": {f"{r:g}": m for r, m in nofall.items()},
             "features": f"point samples on the comb's grid (walker_qp.learned.GridFeatures, tag {feature_tag()})",
@@ -595,6 +611,7 @@ def main(argv: list[str] | None = None) -> int:
             "tuning_out_of_fold": fig,
             "tuning_out_of_fold_per_seed": per_seed,
             "tuning_out_of_fold_per_rate": per_rate,
+            "tuning_out_of_fold_per_seed_and_rate": per_group,
             "tuning_out_of_fold_rate_agreement": agreement,
             "tuning_in_sample": in_sample,
             "tuning_out_of_fold_tradeoff": tradeoff,
@@ -606,7 +623,14 @@ def main(argv: list[str] | None = None) -> int:
         args.out.write_text(text + "\n", encoding="utf-8")
     summary = {k: out["provenance"][k] for k in ("tuning_out_of_fold", "tuning_out_of_fold_per_seed")}
     summary.update(
-        {k: out["provenance"][k] for k in ("tuning_out_of_fold_per_rate", "tuning_out_of_fold_rate_agreement")}
+        {
+            k: out["provenance"][k]
+            for k in (
+                "tuning_out_of_fold_per_rate",
+                "tuning_out_of_fold_per_seed_and_rate",
+                "tuning_out_of_fold_rate_agreement",
+            )
+        }
     )
     print(
         json.dumps(

@@ -282,6 +282,30 @@ def test_the_same_decision_at_100_and_1000_hz_on_synthetic_gait():
     assert all(o[3] is not None for o in outcomes if o[0] == 0), outcomes  # every backward stumble fires
 
 
+#: Tuning fall trials (seed 101, index into its 100 falls) on which the packaged model was checked at
+#: 100 and 1000 Hz closed loop; the model fitted at 100 Hz on the grid means (before the point
+#: samples) detected all of these at 100 Hz and none at 1000 Hz.
+RATE_TRIALS = TRIAL_INDICES_PLACEHOLDER
+
+
+@pytest.mark.parametrize("index", RATE_TRIALS)
+def test_the_same_decision_at_100_and_1000_hz_on_tuning_falls(index):
+    """Issue 11: the same decision at 100 and 1000 Hz, closed loop with the learned trigger, on tuning
+    falls (to one second after the onset): no false trigger, detected at both rates, the trigger times
+    within 0.05 s of each other."""
+    from sim.evaluation.runner import run_population_trial
+    from sim.subjects import generate_population
+
+    falls, _ = generate_population(100, 101, 0.0)
+    sc = falls[index]
+    assert sc.fall is not None
+    sc = replace(sc, duration_s=round(sc.fall.onset_s + 1.0, 3))
+    rows = [run_population_trial(sc, "learned", rate) for rate in (100.0, 1000.0)]
+    assert [r["false_triggers"] for r in rows] == [0, 0], (sc.name, rows)
+    assert all(r["detection_latency_s"] is not None for r in rows), sc.name
+    assert abs(rows[0]["triggered_at_s"] - rows[1]["triggered_at_s"]) <= 0.05, sc.name
+
+
 def test_the_feature_pipeline_is_rate_independent_for_a_lateral_stumble():
     """The same with a one-tree model on the comb residual alone (r_lat > 0.15 m/s for 5 grid samples,
     the stride comb's own rule): a lateral stumble fires at 100 and 1000 Hz within one grid sample."""
