@@ -203,12 +203,20 @@ def replay_all(recs: list[dict[str, Any]], jobs: int = 1) -> list[Replay]:
 
 
 def feature_tag() -> str:
-    """A digest of the feature list and of :class:`GridFeatures`' source: a replay cached under another
-    tag was computed by other feature code and is not reused."""
-    import inspect
+    """A digest of the feature list, the feature code as imported (:class:`GridFeatures`' compiled
+    methods) and its module constants: a replay cached under another tag was computed by other
+    feature code and is not reused (the source file on disk may have changed since the import)."""
+    import marshal
 
-    text = json.dumps(FEATURES) + inspect.getsource(GridFeatures)
-    return hashlib.sha256(text.encode()).hexdigest()[:8]
+    from walker_qp import learned
+
+    parts = [json.dumps([FEATURES, learned.LONG_WINDOW_S, learned.Z_FLOOR_MPS]).encode()]
+    for _, member in sorted(vars(GridFeatures).items()):
+        fn = member.fget if isinstance(member, property) else member
+        code = getattr(fn, "__code__", None)
+        if code is not None:
+            parts.append(marshal.dumps(code))
+    return hashlib.sha256(b"".join(parts)).hexdigest()[:8]
 
 
 def cached_replays(
