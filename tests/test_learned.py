@@ -285,7 +285,7 @@ def test_the_same_decision_at_100_and_1000_hz_on_synthetic_gait():
 #: Tuning fall trials (seed 101, index into its 100 falls) on which the packaged model was checked at
 #: 100 and 1000 Hz closed loop; the model fitted at 100 Hz on the grid means (before the point
 #: samples) detected all of these at 100 Hz and none at 1000 Hz.
-RATE_TRIALS = TRIAL_INDICES_PLACEHOLDER
+RATE_TRIALS = [0, 7, 16, 17, 20, 25, 30, 32, 34]
 
 
 @pytest.mark.parametrize("index", RATE_TRIALS)
