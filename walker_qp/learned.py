@@ -1,10 +1,15 @@
 """Learned fall trigger (``trigger.kind = "learned"``, issue 11): a small classifier on the stride comb's grid.
 
 The features are physical quantities the stride comb (:mod:`walker_qp.stride_comb`) already
-computes, or the same kind of quantity, on its own 10 ms grid (``comb_grid_s``; the
-control-rate readings averaged over each interval, so every feature is the same system at
-100-1000 Hz and only the readings' noise differs), all in the walker's heading frame
-(forward, lateral):
+computes, or the same kind of quantity, on its own 10 ms grid (``comb_grid_s``), all in the
+walker's heading frame (forward, lateral).  Each grid interval contributes one *point sample*:
+its first valid control cycle's reading, odometry and twist (at 100 Hz the interval's only
+cycle; at 1000 Hz the first of ten, at the same instant).  So the features are the same
+system with the same sensor noise at every rate from 100 to 1000 Hz: the grid *mean* of the
+stride comb has the noise of one reading at 100 Hz and of ten averaged at 1000 Hz (a third),
+and a classifier keyed on the noise level (the residual's RMS is one of its inputs) then
+decides differently at the two rates (issue 11: 0.77 vs 0.61 of the validation falls, the
+model fitted at 100 Hz).  The features:
 
 * the comb residual ``r`` [m/s] (the torso's velocity change over ``H`` minus the same
   change one stride earlier), and ``r`` over its own recent RMS (the innovation test's
@@ -28,9 +33,10 @@ provenance: tuning seeds, features, fit date, tuning figures).  The run time is 
 only: each tree is walked to its leaf, the leaves' values summed into a log-odds
 score.  A fall is declared when the score exceeds the model file's ``threshold`` for
 ``persist`` consecutive grid samples; both were chosen on the tuning population for a
-stated false-alarm budget (the model file says which).  Invalid inputs (a NaN reading:
-the force is invalid) are left out of the grid mean, as in the stride comb; a feature
-row that is not finite is never a fall and resets the persistence.
+stated false-alarm budget (the model file says which).  An invalid cycle (a NaN reading:
+the force is invalid; a NaN heading, odometry or twist) is no sample, as in the stride comb:
+the interval's next valid cycle is its point sample; a feature row that is not finite is
+never a fall and resets the persistence.
 """
 
 from __future__ import annotations
@@ -100,6 +106,7 @@ LATERAL_ODD: tuple[str, ...] = (
 LONG_WINDOW_S = 0.5
 #: RMS floor of the z ratios [m/s]: about the filtered velocity's noise at 100 Hz (0.013 m/s).
 Z_FLOOR_MPS = 0.01
+_NAN2 = np.full(2, math.nan)
 #: Thresholds handed to the inner stride comb: out of reach, it only computes (never fires).
 _OUT_OF_REACH_MPS = 10.0
 
@@ -129,6 +136,10 @@ class GridFeatures:
         self.comb = StrideCombTrigger(quiet, gain=False)
         self.lag_h = self.comb.lag_h
         self.lag_long = max(1, round(LONG_WINDOW_S / self.comb.grid_s))
+        from walker_qp.triggers import TriggerInputs  # here: walker_qp.triggers imports this module
+
+        # what the inner comb is handed for a cycle that is not its interval's point sample: the time only
+        self._skip = TriggerInputs(0.0, 0.0, _NAN2, _NAN2, _NAN2, 0.0, 0.0, torso_reading_m=_NAN2)
         self.reset()
 
     def reset(self) -> None:
@@ -137,8 +148,8 @@ class GridFeatures:
         self.x = np.zeros(len(FEATURES))
         self.t_s = math.nan
         self._bin = -1
-        self._acc = [0.0, 0.0, 0.0, 0.0, 0.0]  # d_fwd, d_lat, u_fwd, u_lat, u_yaw summed over the interval
-        self._acc_n = 0
+        self._taken = -1  # the grid interval whose point sample the comb has (-1: none)
+        self._point = (math.nan, math.nan, math.nan, math.nan, math.nan)  # d_fwd, d_lat, u_fwd, u_lat, u_yaw
         self._d_hist = np.zeros((self.lag_h + 1, 4))  # d, u_fwd, u_yaw of the last lag_h + 1 samples (a ring)
 
     @property
@@ -148,18 +159,15 @@ class GridFeatures:
         return c.count * c.grid_s >= c.cfg.comb_warmup_s and c.count > self.lag_h
 
     def update(self, inp: TriggerInputs) -> bool:
-        """One control cycle; True when a new grid sample's feature row is in :attr:`x`."""
+        """One control cycle; True when a new grid sample's feature row is in :attr:`x`.
+
+        Only the first valid cycle of each grid interval is evidence (a *point sample*, see the
+        module docstring): the inner comb is handed the others with their reading invalid, which
+        it leaves out of its interval mean, so its mean is that one reading at every rate.
+        """
         comb = self.comb
         before = comb.count
-        comb.update(inp)
         b = math.floor(float(inp.t_s) / comb.grid_s + 1e-9)
-        new = comb.count != before
-        if new:
-            self._row(float(inp.t_s))
-        if b != self._bin:
-            self._acc = [0.0, 0.0, 0.0, 0.0, 0.0]
-            self._acc_n = 0
-            self._bin = b
         reading = inp.torso_reading_m if inp.torso_reading_m is not None else inp.position_m
         heading = inp.walker_heading_rad if inp.walker_heading_rad is not None else inp.heading_rad
         rx, ry = (float(v) for v in np.asarray(reading, dtype=float).reshape(-1)[:2])
@@ -167,26 +175,33 @@ class GridFeatures:
         wx, wy = (0.0, 0.0) if walker is None else (float(v) for v in np.asarray(walker, dtype=float).reshape(-1)[:2])
         u = [float(v) for v in inp.walker_velocity_mps]
         vals = (rx, ry, wx, wy, float(heading), *u)
-        if all(map(math.isfinite, vals)):  # the comb's own rule: an invalid reading is no evidence
+        # the comb's own rule: an invalid reading (or heading, odometry, twist) is no evidence
+        take = b != self._taken and all(map(math.isfinite, vals))
+        if take:
+            comb.update(inp)
+        else:  # the interval's sample is taken (or this cycle is invalid): the comb only sees the time
+            skip = self._skip
+            skip.t_s, skip.dt_s = inp.t_s, inp.dt_s
+            comb.update(skip)
+        new = comb.count != before
+        if new:
+            self._row(float(inp.t_s))
+        if b != self._bin:
+            self._point = (math.nan, math.nan, math.nan, math.nan, math.nan)
+            self._bin = b
+        if take:
+            self._taken = b
             c, s = math.cos(heading), math.sin(heading)
             dx, dy = rx - wx, ry - wy
-            acc = self._acc
-            acc[0] += c * dx + s * dy
-            acc[1] += -s * dx + c * dy
-            acc[2] += u[0]
-            acc[3] += u[1]
-            acc[4] += u[2]
-            self._acc_n += 1
+            self._point = (c * dx + s * dy, -s * dx + c * dy, u[0], u[1], u[2])
         return new
 
     def _row(self, t_s: float) -> None:
-        comb, n = self.comb, self._acc_n
+        comb = self.comb
         self.t_s = t_s
         x = self.x
-        if n > 0:
-            d_fwd, d_lat, u0, u1, u2 = (a / n for a in self._acc)
-        else:  # the comb made a sample, so its interval had a valid reading; defensive only
-            d_fwd = d_lat = u0 = u1 = u2 = math.nan
+        # the point sample of the interval the comb has just completed (it had a valid reading)
+        d_fwd, d_lat, u0, u1, u2 = self._point
         k = comb.count - 1  # this sample's index
         ring = self._d_hist
         ring[k % ring.shape[0]] = (d_fwd, d_lat, u0, u2)
