@@ -45,7 +45,7 @@ import json
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -106,7 +106,21 @@ LATERAL_ODD: tuple[str, ...] = (
 LONG_WINDOW_S = 0.5
 #: RMS floor of the z ratios [m/s]: about the filtered velocity's noise at 100 Hz (0.013 m/s).
 Z_FLOOR_MPS = 0.01
-_NAN2 = np.full(2, math.nan)
+
+
+class _TimeOnly:
+    """A cycle's time with an invalid reading: what the stride comb reads of :class:`TriggerInputs`
+    (``walker_qp.triggers`` imports this module, so it is not imported here)."""
+
+    def __init__(self) -> None:
+        self.t_s = 0.0
+        self.dt_s = 0.0
+        self.torso_reading_m = np.full(2, math.nan)
+        self.position_m = self.torso_reading_m
+        self.walker_heading_rad = 0.0
+        self.heading_rad = 0.0
+
+
 #: Thresholds handed to the inner stride comb: out of reach, it only computes (never fires).
 _OUT_OF_REACH_MPS = 10.0
 
@@ -136,10 +150,8 @@ class GridFeatures:
         self.comb = StrideCombTrigger(quiet, gain=False)
         self.lag_h = self.comb.lag_h
         self.lag_long = max(1, round(LONG_WINDOW_S / self.comb.grid_s))
-        from walker_qp.triggers import TriggerInputs  # here: walker_qp.triggers imports this module
-
         # what the inner comb is handed for a cycle that is not its interval's point sample: the time only
-        self._skip = TriggerInputs(0.0, 0.0, _NAN2, _NAN2, _NAN2, 0.0, 0.0, torso_reading_m=_NAN2)
+        self._skip = cast("TriggerInputs", _TimeOnly())
         self.reset()
 
     def reset(self) -> None:
