@@ -37,7 +37,10 @@ def test_golden_trial_reproduced(stem: str) -> None:
         got = now[key]
         assert got.shape == ref.shape, f"{stem}.{key}: shape {got.shape} != golden {ref.shape}"
         if ref.dtype.kind == "f":
-            err = np.abs(got - ref)
+            # NaN where the golden has NaN (the learned trigger's value before its warm-up), nowhere else
+            nan = np.isnan(ref)
+            assert np.array_equal(np.isnan(got), nan), f"{stem}.{key}: NaN at other cycles than the golden's"
+            err = np.where(nan, 0.0, np.abs(got - ref))
             worst = int(np.argmax(err.max(axis=1) if err.ndim > 1 else err))
             assert float(err.max()) <= ATOL, (f"{stem}.{key}: |diff| {err.max():.3e} > {ATOL:.0e}, first worst at "
                                               f"cycle {worst} (t = {golden['t_s'][worst]:.3f} s)")

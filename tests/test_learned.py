@@ -58,7 +58,7 @@ def test_the_packaged_model_loads_validates_and_states_its_provenance():
     assert {100.0, 1000.0} <= set(prov["rates_hz"])  # fitted on recordings at both ends of the rate range
     assert model["persist"] >= 1 and math.isfinite(model["threshold"])
     assert isinstance(make_trigger(CFG, 0.01), LearnedTrigger)
-    assert TriggerConfig().kind == "stride_comb"  # not the default
+    assert TriggerConfig().kind == "learned"  # the default since session 6 (docs/fall-prevention.md)
 
 
 @pytest.mark.parametrize(
@@ -404,4 +404,4 @@ def test_the_model_path_is_inside_the_package():
     import walker_qp
 
     assert MODEL_PATH.parent == Path(walker_qp.__file__).parent / "data"
-    assert WalkerConfig().trigger.kind == "stride_comb"
+    assert WalkerConfig().trigger.kind == "learned"

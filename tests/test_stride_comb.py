@@ -195,7 +195,11 @@ def test_invalid_readings_are_no_evidence():
 
 # -- closed loop on the simulated patient (issue 11's tests) --------------------------------------
 
-TRIGGER = "stride_comb"
+
+@pytest.fixture(scope="module", params=["learned", "stride_comb"])
+def trigger(request: pytest.FixtureRequest) -> str:
+    """The default (learned, since session 6) and the stride comb it is built on: issue 11's tests on both."""
+    return str(request.param)
 
 
 def _phase_sweep() -> list[Scenario]:
@@ -228,8 +232,8 @@ def _detected(row: dict) -> bool:
 
 
 @pytest.fixture(scope="module")
-def sweep_rows() -> list[dict]:
-    return [run_population_trial(sc, TRIGGER, 100.0) for sc in _phase_sweep()]
+def sweep_rows(trigger: str) -> list[dict]:
+    return [run_population_trial(sc, trigger, 100.0) for sc in _phase_sweep()]
 
 
 def test_onset_phase_sweep_detections_are_prompt_and_no_trigger_comes_early(sweep_rows):
@@ -249,10 +253,10 @@ def test_onset_phase_sweep_detections_are_prompt_and_no_trigger_comes_early(swee
 
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 11 target not met: stride_comb misses S1 phase 1, S2 phase 2, S4 phases 0-1, S5 phase 1 (10/15)",
+    reason="issue 11 target not met: learned misses S1 and S5 phase 1 (13/15); stride_comb also S2 phase 2, S4 phases 0-1 (10/15)",
 )
 def test_onset_phase_sweep_every_onset_detected(sweep_rows):
-    """Issue 11: every onset of the shipped subjects detected (SGC: 9/15; stride comb: 10/15)."""
+    """Issue 11: every onset of the shipped subjects detected (SGC: 9/15; stride comb: 10/15; learned: 13/15)."""
     missed = [r["scenario"] for r in sweep_rows if not _detected(r)]
     assert missed == []
 
@@ -276,24 +280,24 @@ def _one_sided() -> Scenario:
     return Scenario("one_sided", sub, segs, None, 8, 24.0)
 
 
-def test_side_step_series_and_one_sided_gait_do_not_trigger():
+def test_side_step_series_and_one_sided_gait_do_not_trigger(trigger):
     """Issue 11: a side-step series with 1 s pauses and a strongly one-sided gait (asymmetry 0.5,
     skew 0.3, 5 cm sway, a turn): no trigger.  Before the prediction gain the stride comb fired twice
     and once here (the SGC too): after a pause and at the end of walking it subtracted the last
     stride's sway from a torso that had stopped swaying."""
-    rows = [run_population_trial(sc, TRIGGER, 100.0) for sc in (_side_step_series(), _one_sided())]
+    rows = [run_population_trial(sc, trigger, 100.0) for sc in (_side_step_series(), _one_sided())]
     assert [r["false_triggers"] for r in rows] == [0, 0]
 
 
-def test_forward_fall_caught():
+def test_forward_fall_caught(trigger):
     """Issue 11: a forward fall caught -- shipped forward_fall_S1 detected within 0.3 s and the patient
     caught (the thesis SGC is lateral only: it detects no forward fall)."""
-    r = run_population_trial(shipped("forward_fall_S1"), TRIGGER, 100.0)
+    r = run_population_trial(shipped("forward_fall_S1"), trigger, 100.0)
     assert r["false_triggers"] == 0 and _detected(r) and r["detection_latency_s"] <= 0.3, r
     assert r["patient_caught"], r
 
 
-def test_same_decision_at_100_and_1000_hz():
+def test_same_decision_at_100_and_1000_hz(trigger):
     """Issue 11: the same decision at 100 and 1000 Hz on a set of trials (two shipped falls, to one
     second after the onset): detected at both rates, no false trigger, trigger times within 0.05 s
     (the detector's 10 ms grid; the readings' noise, averaged over ten samples at 1000 Hz, differs).
@@ -303,7 +307,7 @@ def test_same_decision_at_100_and_1000_hz():
         base = shipped(name)
         assert base.fall is not None
         sc = Scenario(name, base.subject, base.segments, base.fall, base.seed, round(base.fall.onset_s + 1.0, 3))
-        rows = [run_population_trial(sc, TRIGGER, rate) for rate in (100.0, 1000.0)]
+        rows = [run_population_trial(sc, trigger, rate) for rate in (100.0, 1000.0)]
         assert [r["false_triggers"] for r in rows] == [0, 0], name
         assert all(_detected(r) for r in rows), name
         assert abs(rows[0]["triggered_at_s"] - rows[1]["triggered_at_s"]) <= 0.05, name

@@ -343,9 +343,9 @@ class TriggerConfig:
     """Fall triggers: Stable Gait Criterion (7.4) and the safety zone baseline (7.2)."""
 
     kind: str = param(
-        "stride_comb",
+        "learned",
         "-",
-        "which trigger arms the tunnel: stride_comb (default: caught more validation falls than sgc with fewer false triggers, docs/fall-prevention.md); sgc = the thesis section 7.4 exactly; learned = a classifier fitted on the tuning population (walker_qp/learned.py)",
+        "which trigger arms the tunnel: learned (default since session 6: a classifier on the stride comb's grid fitted on the tuning population by sim/train_detector.py, walker_qp/learned.py; on validation 9001 at 100 / 1000 Hz it caught 0.82 / 0.82 of the falls with 5.4 / 3.6 false triggers per h, the stride comb 0.78 / 0.78 with 60.4 / 52.0, docs/fall-prevention.md); stride_comb = the physical detector it is built on; sgc = the thesis section 7.4 exactly",
         choices=("stride_comb", "xcom", "sgc", "safety_zone", "none", "learned"),
     )
     sgc_delta_m2_s2: float = param(0.01, "m^2/s^2", "delta of eq 7.23", lo=0.0, hi=10.0, lo_open=True)

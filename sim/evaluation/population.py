@@ -37,7 +37,7 @@ from sim.scenario import Scenario, write_scenario
 from sim.subjects import generate_population, planned_walking_s
 from walker_qp.metrics import poisson_rate_interval, wilson_interval
 
-TRIGGERS = ("stride_comb", "xcom", "sgc", "safety_zone", "none")
+TRIGGERS = ("learned", "stride_comb", "xcom", "sgc", "safety_zone", "none")
 BREAKDOWNS = ("direction", "moment", "speed_band", "bws_band")
 
 
