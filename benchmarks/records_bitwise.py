@@ -1,8 +1,8 @@
 """Are two checkouts' controllers the same numbers, bit for bit? (issue #13: a speed-up must not change one)
 
-``tests/test_golden.py`` holds two recorded trials to 1e-9.  This runs sixteen trials (four
-shipped scenarios at 200-1000 Hz, each with the default stride comb, the SGC, the safety zone
-and the SGC with every optional term on) and saves, per cycle, the trigger value and decision, the guard's scale and
+``tests/test_golden.py`` holds two recorded trials to 1e-9.  This runs twenty trials (four
+shipped scenarios at 200-1000 Hz, each with the default learned detector, the stride comb, the
+SGC, the safety zone and the SGC with every optional term on) and saves, per cycle, the trigger value and decision, the guard's scale and
 hard-row violation, the command, the reference, the estimates, the support force, the slack and
 the wheel commands; ``--compare`` then says whether two such files are identical::
 
@@ -27,6 +27,7 @@ TRIALS = {
     "forward_fall_S2": (200.0, 2500),
 }
 TRIGGERS: dict[str, dict[str, Any]] = {
+    "learned": {"kind": "learned"},
     "stride_comb": {"kind": "stride_comb"},
     "sgc": {"kind": "sgc"},
     "safety_zone": {"kind": "safety_zone"},
