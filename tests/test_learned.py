@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
@@ -405,3 +406,24 @@ def test_the_model_path_is_inside_the_package():
 
     assert MODEL_PATH.parent == Path(walker_qp.__file__).parent / "data"
     assert WalkerConfig().trigger.kind == "learned"
+
+
+def test_the_packaged_model_is_parsed_once_per_version_of_the_file(tmp_path):
+    """A trial builds a trigger: the 200 trees are parsed once, not at every build; a changed file is
+    parsed again, and a model handed in is the one used."""
+    from walker_qp import learned
+
+    a, b = LearnedTrigger(CFG, 0.01), LearnedTrigger(CFG, 0.01)
+    assert a.ensemble is b.ensemble and a.model is b.model
+    copy_path = tmp_path / "model.json"
+    copy_path.write_text(learned.MODEL_PATH.read_text(encoding="utf-8"), encoding="utf-8")
+    first = learned.packaged_model(copy_path)
+    assert learned.packaged_model(copy_path)[1] is first[1]
+    model = copy.deepcopy(first[0])
+    model["threshold"] = first[0]["threshold"] + 1.0
+    copy_path.write_text(json.dumps(model), encoding="utf-8")
+    os.utime(copy_path, ns=(0, copy_path.stat().st_mtime_ns + 10**9))
+    again = learned.packaged_model(copy_path)
+    assert again[1] is not first[1] and again[0]["threshold"] == model["threshold"]
+    own = LearnedTrigger(CFG, 0.01, model=model)
+    assert own.threshold == model["threshold"] and own.ensemble is not a.ensemble

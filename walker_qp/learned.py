@@ -41,6 +41,7 @@ never a fall and resets the persistence.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import replace
@@ -382,6 +383,21 @@ def load_model(path: Path | str | None = None) -> dict[str, Any]:
     return model
 
 
+@functools.lru_cache(maxsize=4)
+def _cached_model(path: str, mtime_ns: int, size: int) -> tuple[dict[str, Any], TreeEnsemble]:
+    """The model file at ``path`` and its ensemble, parsed once per version of the file (a trial
+    builds a trigger: parsing 200 trees took ~25 ms of each).  Both are only read afterwards."""
+    model = load_model(path)
+    return model, TreeEnsemble(model)
+
+
+def packaged_model(path: Path | str | None = None) -> tuple[dict[str, Any], TreeEnsemble]:
+    """The (packaged) model and its ensemble, parsed again only when the file changes."""
+    p = Path(path or MODEL_PATH)
+    st = p.stat()
+    return _cached_model(str(p.resolve()), st.st_mtime_ns, st.st_size)
+
+
 class LearnedTrigger:
     """``trigger.kind = "learned"``: the model's score over its threshold for ``persist`` grid samples.
 
@@ -397,8 +413,10 @@ class LearnedTrigger:
 
     def __init__(self, cfg: TriggerConfig, dt_s: float | None = None, model: dict[str, Any] | None = None) -> None:
         self.cfg = cfg
-        self.model = model if model is not None else load_model()
-        self.ensemble = TreeEnsemble(self.model)
+        if model is None:
+            self.model, self.ensemble = packaged_model()
+        else:
+            self.model, self.ensemble = model, TreeEnsemble(model)
         self.threshold = float(self.model["threshold"])
         self.persist = int(self.model["persist"])
         self.features = GridFeatures(cfg)
