@@ -260,8 +260,8 @@ class StrideCombTrigger:
         self.res_hist: list[tuple[float, float]] = [(0.0, 0.0)] * (self.gap + 1)
         self.judged = 0  # residuals computed
         self.var_weight = 0.0
-        self.res_var = np.zeros(2)  # EMA of the residual's square, gap old: the gait's own prediction error
-        self._res_var = (0.0, 0.0)  # the same two floats
+        # EMA of the residual's square, gap old: the gait's own prediction error (floats: the hot path)
+        self._res_var = (0.0, 0.0)
         self.over = {d: 0 for d, _, _ in DIRECTIONS}
         self.fired_axis = ""
         self.score = 0.0
@@ -276,6 +276,12 @@ class StrideCombTrigger:
             and self.count * self.grid_s >= c.comb_warmup_s
             and self.judged * self.grid_s >= c.comb_innovation_gap_s + 0.5 * c.comb_innovation_time_s
         )
+
+    @property
+    def res_var(self) -> Array:
+        """EMA of the residual's square per axis, ``gap`` samples old [(m/s)^2] (not bias-corrected:
+        divide by :attr:`var_weight`)."""
+        return np.array(self._res_var)
 
     @property
     def value(self) -> float:
@@ -360,7 +366,6 @@ class StrideCombTrigger:
             v0, v1 = self._res_var
             v0, v1 = v0 + kv * (o0 * o0 - v0), v1 + kv * (o1 * o1 - v1)
             self._res_var = (v0, v1)
-            self.res_var[:] = (v0, v1)
             self.var_weight += kv * (1.0 - self.var_weight)  # the EMA's bias correction (its start at 0)
         # judged once the gait has shown its period and its prediction error has been measured
         if not self.judging:
