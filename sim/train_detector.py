@@ -40,11 +40,9 @@ from typing import Any
 
 import numpy as np
 
-from sim.backend import InMemoryBackend
 from sim.scenario import Scenario
-from sim.trials import trial_config
+from sim.tune_trigger import closed_loop_inputs
 from walker_qp.config import TriggerConfig
-from walker_qp.controller import Controller, make_solver
 from walker_qp.learned import FEATURES, LATERAL_ODD, SCHEMA, GridFeatures, TreeEnsemble
 from walker_qp.triggers import TriggerInputs
 
@@ -65,32 +63,16 @@ def record(job: tuple[Scenario, float]) -> dict[str, Any]:
     moves this cycle (the evaluator's exposure for a false-trigger rate).
     """
     sc, rate = job
-    cfg = trial_config(sc, {"trigger": {"kind": "none"}, "control": {"rate_hz": rate}})
-    ctl = Controller(cfg, make_solver(cfg))
-    rows: list[tuple[float, ...]] = []
-    inner = ctl.trigger.update
-
-    def tap(inp: Any) -> bool:
-        r, w, u = inp.torso_reading_m, inp.walker_position_m, inp.walker_velocity_mps
-        rows.append((inp.t_s, float(r[0]), float(r[1]), float(w[0]), float(w[1]), float(inp.walker_heading_rad), *u))
-        return inner(inp)
-
-    ctl.trigger.update = tap  # type: ignore[method-assign]
-    backend = InMemoryBackend(cfg, sc)
-    meas = backend.reset()
-    walking = []
-    for _ in range(round(sc.total_duration_s / cfg.dt_s)):
-        meas = backend.step(ctl.step(meas))
-        walking.append(bool(backend.world.patient.state.walking))
+    inputs, walking, backend, dt_s = closed_loop_inputs(sc, rate)
     st = backend.world.patient.state
     return {
         "name": sc.name,
         "onset": math.nan if sc.fall is None else float(sc.fall.onset_s),
         "direction": "" if sc.fall is None else str(sc.fall.direction),
         "fell_at": float(st.outcome_time_s) if st.outcome == "fell" else math.nan,
-        "dt_s": float(cfg.dt_s),
-        "inputs": np.array(rows),
-        "walking": np.array(walking),
+        "dt_s": float(dt_s),
+        "inputs": inputs,
+        "walking": walking,
     }
 
 

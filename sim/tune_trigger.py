@@ -54,43 +54,50 @@ OUT_OF_REACH_M = 100.0
 COLUMNS = {"dev": 1, "rel": 3, "comb": 5}
 
 
-def record(job: tuple[Scenario, float]) -> dict[str, Any]:
-    """One trial closed loop with the tunnel off; the trigger inputs of every cycle.
+def closed_loop_inputs(sc: Scenario, rate_hz: float) -> tuple[np.ndarray, np.ndarray, InMemoryBackend, float]:
+    """Run ``sc`` closed loop with the tunnel off and tap the controller's own trigger inputs.
 
-    Columns: ``t, reading x, y, walker x, y, heading, commanded twist v_fwd, v_lat`` (NaN reading:
-    force invalid).
+    Until a first trigger the loop is the same with any trigger, so these are the inputs every
+    trigger would see.  Returns the rows of every cycle (``t, reading x, y, walker x, y, heading,
+    commanded twist v_fwd, v_lat, l' x yaw rate``; a NaN reading: the force invalid), whether the
+    patient's path moves in each cycle (the evaluator's exposure for a false-trigger rate), the
+    backend (the patient's outcome) and the control period [s].  The one recording loop of this
+    script and of ``sim/train_detector.py``.
     """
-    sc, rate = job
-    cfg = trial_config(sc, {"trigger": {"kind": "none"}, "control": {"rate_hz": rate}})
+    cfg = trial_config(sc, {"trigger": {"kind": "none"}, "control": {"rate_hz": rate_hz}})
     ctl = Controller(cfg, make_solver(cfg))
     rows: list[tuple[float, ...]] = []
     inner = ctl.trigger.update
 
-    def tap(inp: Any) -> bool:  # the controller's own trigger inputs, every cycle
-        r, w = inp.torso_reading_m, inp.walker_position_m
-        u = inp.walker_velocity_mps
-        rows.append(
-            (inp.t_s, float(r[0]), float(r[1]), float(w[0]), float(w[1]), float(inp.walker_heading_rad), u[0], u[1])
-        )
+    def tap(inp: Any) -> bool:
+        r, w, u = inp.torso_reading_m, inp.walker_position_m, inp.walker_velocity_mps
+        rows.append((inp.t_s, float(r[0]), float(r[1]), float(w[0]), float(w[1]), float(inp.walker_heading_rad), *u))
         return inner(inp)
 
     ctl.trigger.update = tap  # type: ignore[method-assign]
     backend = InMemoryBackend(cfg, sc)
     meas = backend.reset()
-    walking = []  # the exposure of a false-trigger rate: the patient's path moves (the evaluator's own rule)
+    walking = []
     for _ in range(round(sc.total_duration_s / cfg.dt_s)):
         meas = backend.step(ctl.step(meas))
         walking.append(bool(backend.world.patient.state.walking))
+    return np.array(rows), np.array(walking), backend, cfg.dt_s
+
+
+def record(job: tuple[Scenario, float]) -> dict[str, Any]:
+    """One trial closed loop with the tunnel off; the trigger inputs of every cycle
+    (:func:`closed_loop_inputs`; the replay reads the first eight columns)."""
+    sc, rate = job
+    inputs, walking, backend, dt_s = closed_loop_inputs(sc, rate)
+    st = backend.world.patient.state
     return {
-        "walking": np.array(walking),
+        "walking": walking,
         "name": sc.name,
         "fall": None if sc.fall is None else (sc.fall.onset_s, sc.fall.direction),
-        "dt_s": cfg.dt_s,
-        "inputs": np.array(rows),
+        "dt_s": dt_s,
+        "inputs": inputs,
         "fell": bool(backend.truth().get("fallen", False)),
-        "fell_at": (
-            backend.world.patient.state.outcome_time_s if backend.world.patient.state.outcome == "fell" else None
-        ),
+        "fell_at": st.outcome_time_s if st.outcome == "fell" else None,
         "tags": dict(getattr(sc, "tags", {}) or {}),
         "segments": [(seg.kind, seg.duration_s) for seg in sc.segments],
     }
