@@ -35,6 +35,22 @@ EXITFLAGS: dict[int, str] = {
 #: below the safety filter's 1e-6 hard-row tolerance (DAQP's default is 1e-6).
 DEFAULTS: dict[str, Any] = {"primal_tol": 1e-9}
 
+#: Below this magnitude in every entry, ``x @ x`` of a QP's point (a few entries) cannot overflow,
+#: in any order of summation: its finiteness is the entries' (see :func:`finite_point`).
+_SMALL = 1e150
+
+
+def finite_point(x: Any) -> bool:
+    """``math.isfinite(x @ x)``, the same answer without the BLAS call in the usual case (issue #13).
+
+    Every entry finite and below :data:`_SMALL` in magnitude: the sum of a few squares is finite
+    whatever the order (n * 1e300 < 1.8e308 for any n here).  Otherwise (NaN, inf, a huge entry)
+    ``x @ x`` itself decides, as before.
+    """
+    if all(map(_SMALL.__gt__, map(abs, x.tolist()))):  # NaN compares False: the general check
+        return True
+    return math.isfinite(x @ x)
+
 
 class DAQPBackend(Backend):
     """DAQP (Arnström et al.), exact up to its primal tolerance on small dense QPs.
@@ -68,6 +84,8 @@ class DAQPBackend(Backend):
         self._model: Any = None
         self._shape: tuple[int, int] | None = None
         self.cold_retries = 0
+        self._bounds_from: tuple[Any, Any] | None = None  # see :meth:`_update`
+        self._p_from: Any = None  # the cost array :attr:`_mv_p` views
 
     # -- workspace --------------------------------------------------------------------------
     def _setup(self, problem: Problem) -> int:
@@ -89,6 +107,8 @@ class DAQPBackend(Backend):
         flag, _ = model.setup(self._H, self._f, self._A, self._bu, self._bl, self._sense)
         self._model = model
         self._shape = (m, n)
+        self._bounds_from = None  # the model reads its own copies: the next update hands it the caller's
+        self._p_from = None
         return int(flag)
 
     def _update(self, problem: Problem) -> None:
@@ -99,10 +119,19 @@ class DAQPBackend(Backend):
         arrays overwritten with NaN after the update, every solve the same bits), so ``f``, ``A``
         and the bounds are passed as the caller's arrays, no copy (issue #13).  ``H`` is still
         copied into an owned array: the copy is what a changed cost is detected against.
+
+        The bounds are passed only when they are other arrays than the last update's: DAQP's
+        model keeps a pointer to the arrays it was last given and re-derives its shifted bounds
+        from them whenever ``f`` changes (every update here), so the same arrays, overwritten in
+        place by the builder, are read again at this update (``tests/test_solvers.py`` holds the
+        two ways to the same bits over in-place changes of the bounds).
         """
         H = self._H
-        if self._mv_H != memoryview(problem.P):  # type: ignore[arg-type]  # as above
-            H[:] = problem.P
+        p = problem.P
+        if p is not self._p_from:  # a memoryview of the caller's cost, made once per array
+            self._p_from, self._mv_p = p, memoryview(p)  # type: ignore[arg-type]  # as above
+        if self._mv_H != self._mv_p:
+            H[:] = p
             self._model.update(H=H)
         eq = self._eq
         np.equal(problem.l, problem.u, out=eq)
@@ -111,8 +140,12 @@ class DAQPBackend(Backend):
             self._eq_set[:] = eq
             self._sense = np.where(eq, SENSE_EQUALITY, SENSE_INEQUALITY).astype(np.int32)
             self._model.update(f=problem.q, A=problem.A, bupper=problem.u, blower=problem.l, sense=self._sense)
+            self._bounds_from = (problem.u, problem.l)
+        elif self._bounds_from is not None and problem.u is self._bounds_from[0] and problem.l is self._bounds_from[1]:
+            self._model.update(f=problem.q, A=problem.A)  # the bounds: re-read through the model's pointers
         else:
             self._model.update(f=problem.q, A=problem.A, bupper=problem.u, blower=problem.l)
+            self._bounds_from = (problem.u, problem.l)
 
     # -- solve ------------------------------------------------------------------------------
     def solve(self, problem: Problem) -> Solution:
@@ -132,13 +165,13 @@ class DAQPBackend(Backend):
                 flag = self._setup(problem)
         t1 = time.perf_counter()
         x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, _NO_INFO)
-        if exitflag < 1 or x is None or not math.isfinite(x @ x):
+        if exitflag < 1 or x is None or not finite_point(x):
             # a warm start can cycle or stall: one cold retry from the same data
             retried = True
             self.cold_retries += 1
             flag = self._setup(problem)
             x, fval, exitflag, info = self._model.solve() if flag >= 0 else (None, math.nan, flag, _NO_INFO)
-            if exitflag < 1 or x is None or not math.isfinite(x @ x):
+            if exitflag < 1 or x is None or not finite_point(x):
                 total = timed() - c0
                 build = min(t1 - t0, total)
                 self.reset()

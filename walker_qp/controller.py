@@ -430,9 +430,11 @@ class Controller:
             self._stale_estimates = False
             self.estimator.reset(pose)
             self.trigger.reset()
-        est = self.estimator.update(pose)
-        est_t = est.T.tolist()  # rows p, v, a; columns x, y, psi
-        heading, yaw_rate = est_t[0][2], est_t[1][2]
+        x, y, psi = pose.tolist()
+        e = self.estimator.correct((x, y, psi))  # p, v, a of x, then of y, then of psi
+        est_t = [e[0::3], e[1::3], e[2::3]]  # rows p, v, a; columns x, y, psi
+        est = self.estimator.state
+        heading, yaw_rate = e[6], e[7]
         c, s = math.cos(heading), math.sin(heading)
         fx, fy = wrench[0], wrench[1]
         force_world = (c * fx - s * fy, s * fx + c * fy)
@@ -440,13 +442,14 @@ class Controller:
         vel_cmd_world = (c * up0 - s * up1, s * up0 + c * up1)
 
         # torso estimate (section 7.4: the SGC watches the torso), then trigger and state machine
-        x, y, psi = pose.tolist()
         z = self._z
-        z[:] = torso_reading(x, y, psi, force_world, vel_cmd_world, self._k_int, self._b_int)
+        zt = torso_reading(x, y, psi, force_world, vel_cmd_world, self._k_int, self._b_int)
+        z[:] = zt
         if restart:
             self.torso.reset(z)
-        torso = self.torso.update(z)
-        tor_t = torso.T.tolist()
+        tf = self.torso.correct(zt)
+        tor_t = [tf[0::3], tf[1::3], tf[2::3]]
+        torso = self.torso.state
         marks[3] = time.perf_counter()
         pos = est[:2, 0]
         if self._zone:  # eq 7.1: the walker's own displacement

@@ -16,6 +16,7 @@ allocation per cycle.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
@@ -262,13 +263,16 @@ class KalmanBank(_AxisStates):
         # scratch, all preallocated: a broadcast or a reduction along an axis would make numpy
         # allocate iterator buffers every call, so both are written as (axes x axes) products
         self._xp = np.zeros((axes, 3))
-        self._tmp = np.zeros((axes, 3))
         self._hx = np.zeros((axes, axes))  # xp @ H': its diagonal is H_a x_a per axis
         self._hx_diag = self._hx.reshape(-1)[:: axes + 1]
-        self._innov = np.zeros((axes, axes))  # diag(z - H x): times K gives K_a y_a per row, exactly
-        self._innov_diag = self._innov.reshape(-1)[:: axes + 1]
+        # the gains as floats: row k holds K_k of every axis, flat (converted one row per cycle)
+        self._gain_rows = table.reshape(n, axes * 3)
+        self._steady = tuple(self.steady_gain.ravel().tolist())
+        self._state_flat = self.state.reshape(-1)  # views (re-made by a SharedPrediction)
+        self._xp_flat = self._xp.reshape(-1)
         #: the prediction made ahead for this cycle by a :class:`SharedPrediction` (None: make it here)
-        self._ahead: Array | None = None
+        self._ahead: SharedPrediction | None = None
+        self._ahead_row = 0  # this bank's first row in it
         self._ahead_state: Array | None = None  # the state array it was made from
         self._ahead_fresh = False
         self.reset(pose0)
@@ -293,25 +297,79 @@ class KalmanBank(_AxisStates):
 
     def update(self, z: Array) -> Array:
         """Predict and correct every axis with one reading each; returns :attr:`state`."""
-        xp, tmp = self._xp, self._tmp
-        hx = self._ahead
-        if self._ahead_fresh and hx is not None and self.state is self._ahead_state:
+        self.correct(np.asarray(z, dtype=float).reshape(self.axes).tolist())
+        return self.state
+
+    def correct(self, z: Sequence[float]) -> list[float]:
+        """:meth:`update` with the readings as floats; returns the new state as floats, flat
+        (``p, v, a`` of axis 0, then of axis 1, ...), and writes it into :attr:`state`.
+
+        The prediction ``x <- F x`` and ``H F x`` (eq 6.4) are numpy's products (OpenBLAS uses FMA,
+        floats would not: other bits); the correction ``x <- x + K_k (z - H x)`` (eq 6.8) is done in
+        floats, the same IEEE operations numpy made (issue #13): the innovation is one subtraction
+        per axis, the product ``diag(y) K`` of the numpy form is ``y_a K_aj`` rounded once (its other
+        terms are exact zeros) and ``+ 0.0`` gives its zero the sign BLAS's zero-started sum gives
+        it, and the sum one addition (``tests/test_estimator_equivalence.py`` holds the two forms to
+        the same bits, transient included).
+        """
+        ahead = self._ahead
+        if self._ahead_fresh and ahead is not None and self.state is self._ahead_state:
             # F x and H F x made ahead, from this very state (SharedPrediction)
             self._ahead_fresh = False
+            xp, hx, o = ahead.xp_list, ahead.hx_list, self._ahead_row
         else:
-            np.dot(self.state, self.ft, out=xp)  # x <- F x, per row (eq 6.4)
-            np.dot(xp, self._ht, out=self._hx)
-            hx = self._hx_diag
-        np.subtract(z, hx, out=self._innov_diag)  # innovation y = z - H x (eq 6.8)
+            np.dot(self.state, self.ft, out=self._xp)  # x <- F x, per row (eq 6.4)
+            np.dot(self._xp, self._ht, out=self._hx)
+            xp, hx, o = self._xp_flat.tolist(), self._hx_diag.tolist(), 0
         k = self.k
         if k < self.schedule_steps:
-            gain = self.gains[k]
+            g: Sequence[float] = self._gain_rows[k].tolist()
             self.k = k + 1
         else:
-            gain = self.steady_gain
-        np.dot(self._innov, gain, out=tmp)  # row a: y_a K_a (the off-diagonal zeros add exactly 0)
-        np.add(xp, tmp, out=self.state)  # x <- x + K y
-        return self.state
+            g = self._steady
+        i = 3 * o
+        axes = self.axes
+        if axes == 3:
+            y0, y1, y2 = z[0] - hx[o], z[1] - hx[o + 1], z[2] - hx[o + 2]  # innovation (eq 6.8)
+            new = [
+                xp[i] + (y0 * g[0] + 0.0),
+                xp[i + 1] + (y0 * g[1] + 0.0),
+                xp[i + 2] + (y0 * g[2] + 0.0),
+                xp[i + 3] + (y1 * g[3] + 0.0),
+                xp[i + 4] + (y1 * g[4] + 0.0),
+                xp[i + 5] + (y1 * g[5] + 0.0),
+                xp[i + 6] + (y2 * g[6] + 0.0),
+                xp[i + 7] + (y2 * g[7] + 0.0),
+                xp[i + 8] + (y2 * g[8] + 0.0),
+            ]
+        elif axes == 4:
+            y0, y1, y2, y3 = z[0] - hx[o], z[1] - hx[o + 1], z[2] - hx[o + 2], z[3] - hx[o + 3]
+            new = [
+                xp[i] + (y0 * g[0] + 0.0),
+                xp[i + 1] + (y0 * g[1] + 0.0),
+                xp[i + 2] + (y0 * g[2] + 0.0),
+                xp[i + 3] + (y1 * g[3] + 0.0),
+                xp[i + 4] + (y1 * g[4] + 0.0),
+                xp[i + 5] + (y1 * g[5] + 0.0),
+                xp[i + 6] + (y2 * g[6] + 0.0),
+                xp[i + 7] + (y2 * g[7] + 0.0),
+                xp[i + 8] + (y2 * g[8] + 0.0),
+                xp[i + 9] + (y3 * g[9] + 0.0),
+                xp[i + 10] + (y3 * g[10] + 0.0),
+                xp[i + 11] + (y3 * g[11] + 0.0),
+            ]
+        else:
+            new = []
+            for a in range(axes):
+                y = z[a] - hx[o + a]
+                j = 3 * a
+                new += (
+                    xp[i + j] + (y * g[j] + 0.0),
+                    xp[i + j + 1] + (y * g[j + 1] + 0.0),
+                    xp[i + j + 2] + (y * g[j + 2] + 0.0),
+                )
+        self._state_flat[:] = new
+        return new
 
 
 class SharedPrediction:
@@ -346,11 +404,17 @@ class SharedPrediction:
         self._ht = np.ascontiguousarray(np.vstack([b.h for b in banks]).T)
         self._hx = np.zeros((n, n))  # xp @ H' of every row against every row: its diagonal is used
         hx_diag = self._hx.reshape(-1)[:: n + 1]
+        self._hx_diag = hx_diag
+        #: this cycle's predictions as floats (rows of :attr:`state` flat; the diagonal of ``H F x``)
+        self.xp_list: list[float] = []
+        self.hx_list: list[float] = []
+        self._xp_flat = self._xp.reshape(-1)
         o = 0
         for b in banks:
             rows = slice(o, o + b.axes)
             self.state[rows] = b.state
-            b.state, b._xp, b._ahead = self.state[rows], self._xp[rows], hx_diag[rows]
+            b.state, b._xp, b._ahead, b._ahead_row = self.state[rows], self._xp[rows], self, o
+            b._state_flat, b._xp_flat = b.state.reshape(-1), b._xp.reshape(-1)  # views of contiguous rows
             b._ahead_state = b.state
             o += b.axes
 
@@ -358,6 +422,7 @@ class SharedPrediction:
         """``F x`` and ``H F x`` of every bank's current state; each bank's next :meth:`KalmanBank.update` uses them."""
         np.dot(self.state, self.ft, out=self._xp)  # x <- F x, per row (eq 6.4)
         np.dot(self._xp, self._ht, out=self._hx)
+        self.xp_list, self.hx_list = self._xp_flat.tolist(), self._hx_diag.tolist()
         for b in self.banks:
             b._ahead_fresh = True
 
@@ -397,8 +462,8 @@ class EncoderFilter:
         if not self.started:  # the first reading, or the first after an outage: start from it
             self.bank.reset(np.array([w0, w1, w2, w3]))
             self.started = True
-        st = self.bank.update(np.array([w0, w1, w2, w3]))
-        self.positions_m = st[:, 0].tolist()
+        s = self.bank.correct((w0, w1, w2, w3))
+        self.positions_m = [s[0], s[3], s[6], s[9]]
         return self.positions_m
 
     def predict(self) -> None:
@@ -592,3 +657,7 @@ class StateEstimator(_AxisStates):
             kf.update(np.array([[pose[i]]]))
             self.state[i] = kf.x[:, 0]
         return self.state
+
+    def correct(self, z: Sequence[float]) -> list[float]:
+        """:meth:`update` with the readings as floats; the state as floats, flat (as :meth:`KalmanBank.correct`)."""
+        return self.update(np.asarray(z, dtype=float)).ravel().tolist()

@@ -261,6 +261,7 @@ class HardRows:
         self._arrays = (a, lo, up, problem.hard_rows)  # the views above are of these very arrays
         self._views: dict[int, tuple[Array, ...]] = {}
         self.k = 2 * nw  # rows in use this cycle
+        self._n = problem.n  # columns of G
         self._base = 2 * nw
         self._set_k(self._base)
 
@@ -276,7 +277,7 @@ class HardRows:
     def _refresh_rows(self) -> None:
         """The rows' bounds and scales as floats (refreshed with the faces)."""
         self._hm_rows = self._hmk.tolist()  # the guard's bounds
-        self._hd_rows = list(zip(self._h.tolist(), self._d.tolist(), strict=True))  # the violation's
+        self._h_rows, self._d_rows = self._h.tolist(), self._d.tolist()  # the violation's
 
     def update(self, problem: Problem) -> tuple[Array, Array]:
         """Read this cycle's hard rows off the builder's ``problem``; return ``(G, h)`` (views)."""
@@ -320,10 +321,11 @@ class HardRows:
     def violation(self, x: Array) -> float:
         """:func:`solvers.base.halfspace_violation` of this cycle's rows at ``x`` (same number)."""
         gx = self._gxk
-        np.dot(self._g, x[: self.g.shape[1]], out=gx)
+        n = self._n
+        np.dot(self._g, x if x.shape[0] == n else x[:n], out=gx)  # the same product (x[:n] is x then)
         # (G x - h) / max(1, |h|) per row in floats (the two elementwise operations numpy made), and a
         # Python max of a few floats: exact, and a fraction of numpy's calls and reduction
-        rows = [(v - h) / d for v, (h, d) in zip(gx.tolist(), self._hd_rows, strict=True)]
+        rows = list(map(operator.truediv, map(operator.sub, gx.tolist(), self._h_rows), self._d_rows))
         if math.isfinite(sum(rows)):
             return max(rows)
         # a non-finite x makes every row NaN or inf (its zero coefficients too): the general function
