@@ -140,7 +140,7 @@ def halfspace_violation(g: Array, h: Array, x: Array) -> float:
     return v if not math.isnan(v) else float("inf")
 
 
-@dataclass
+@dataclass(slots=True)
 class Solution:
     """What a backend returns.
 

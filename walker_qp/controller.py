@@ -29,7 +29,7 @@ from walker_qp.estimation import (
     torso_noise,
 )
 from walker_qp.fall_prevention import FallPrevention, SpeedObserver, TunnelState
-from walker_qp.kinematics import Kinematics
+from walker_qp.kinematics import PACK3, Kinematics
 from walker_qp.log import RateLimitedLog
 from walker_qp.safety_filter import FilterResult, SafetyFilter, TunnelInputs, make_backend
 from walker_qp.stop import StopStep
@@ -444,7 +444,7 @@ class Controller:
         # torso estimate (section 7.4: the SGC watches the torso), then trigger and state machine
         z = self._z
         zt = torso_reading(x, y, psi, force_world, vel_cmd_world, self._k_int, self._b_int)
-        z[:] = zt
+        PACK3(z, 0, *zt)
         if restart:
             self.torso.reset(z)
         tf = self.torso.correct(zt)

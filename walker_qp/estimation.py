@@ -16,6 +16,7 @@ allocation per cycle.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Sequence
 from functools import lru_cache
 from typing import TYPE_CHECKING
@@ -24,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from walker_qp.config import EstimatorConfig, SensorConfig
-from walker_qp.kinematics import CasterFrame, Kinematics, baseline_rotation
+from walker_qp.kinematics import PACK3, CasterFrame, Kinematics, baseline_rotation
 
 if TYPE_CHECKING:  # filterpy is imported where a filterpy filter is built: its package pulls in
     # scipy.stats (about 0.4 s of the run's start-up) and the hot path never needs it
@@ -268,8 +269,9 @@ class KalmanBank(_AxisStates):
         # the gains as floats: row k holds K_k of every axis, flat (converted one row per cycle)
         self._gain_rows = table.reshape(n, axes * 3)
         self._steady = tuple(self.steady_gain.ravel().tolist())
-        self._state_flat = self.state.reshape(-1)  # views (re-made by a SharedPrediction)
-        self._xp_flat = self._xp.reshape(-1)
+        self._xp_flat = self._xp.reshape(-1)  # a view (re-made by a SharedPrediction)
+        # writes the state's floats into :attr:`state` as they are (a C-contiguous block of rows)
+        self._pack = struct.Struct(f"{3 * axes}d").pack_into
         #: the prediction made ahead for this cycle by a :class:`SharedPrediction` (None: make it here)
         self._ahead: SharedPrediction | None = None
         self._ahead_row = 0  # this bank's first row in it
@@ -368,7 +370,7 @@ class KalmanBank(_AxisStates):
                     xp[i + j + 1] + (y * g[j + 1] + 0.0),
                     xp[i + j + 2] + (y * g[j + 2] + 0.0),
                 )
-        self._state_flat[:] = new
+        self._pack(self.state, 0, *new)
         return new
 
 
@@ -414,7 +416,7 @@ class SharedPrediction:
             rows = slice(o, o + b.axes)
             self.state[rows] = b.state
             b.state, b._xp, b._ahead, b._ahead_row = self.state[rows], self._xp[rows], self, o
-            b._state_flat, b._xp_flat = b.state.reshape(-1), b._xp.reshape(-1)  # views of contiguous rows
+            b._xp_flat = b._xp.reshape(-1)  # a view of contiguous rows
             b._ahead_state = b.state
             o += b.axes
 
@@ -583,7 +585,7 @@ class Odometry:
         x, y, psi = self.pose.tolist()
         psi_mid = psi + 0.5 * dpsi
         c, s = math.cos(psi_mid), math.sin(psi_mid)
-        self.pose[:] = (x + (c * dx - s * dy), y + (s * dx + c * dy), psi + dpsi)
+        PACK3(self.pose, 0, x + (c * dx - s * dy), y + (s * dx + c * dy), psi + dpsi)
         n1, n2 = self.kin.caster_increments(a1, a2, d0, d1, d2, d3, dpsi)
         if self._shift is not None:  # the homing reference moved (:meth:`_reference`)
             n1, n2 = n1 - self._shift[0], n2 - self._shift[1]

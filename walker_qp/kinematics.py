@@ -14,6 +14,7 @@ eq 4.1 exactly: ``v_X' = S/D (v1 - v2)``, ``v_Y' = (v1 + v2)/2``.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -193,6 +194,13 @@ def _fill(out: Array, rows: tuple[float, ...]) -> Array:
     return out
 
 
+#: Write 12 floats into a C-contiguous float64 buffer as they are (a numpy slice assignment from a
+#: tuple converts element by element: ~3x the time; issue #13).
+PACK12 = struct.Struct("12d").pack_into
+#: The same for 3 floats.
+PACK3 = struct.Struct("3d").pack_into
+
+
 class CasterFrame:
     """``T(alpha)`` and its least-squares left inverse at one pair of caster angles.
 
@@ -212,8 +220,7 @@ class CasterFrame:
 
     def __init__(self, kin: Kinematics) -> None:
         self.kin = kin
-        self.t = np.zeros((4, 3))
-        self._t_flat = self.t.reshape(-1)  # a view: slice assignment into it allocates nothing
+        self.t = np.zeros((4, 3))  # C-contiguous: written by PACK12
         self.alphas_rad = (math.nan, math.nan)
         self.rows: tuple[float, ...] = ()
         self.pinv_rows: tuple[float, ...] = ()
@@ -224,7 +231,7 @@ class CasterFrame:
             self.alphas_rad = (alpha1_rad, alpha2_rad)
             self.rows = wheel_rows(alpha1_rad, alpha2_rad, self.kin.jw_inv_rows, self.kin.platform_rows)
             self.pinv_rows = left_inverse_rows(self.rows)
-            self._t_flat[:] = self.rows
+            PACK12(self.t, 0, *self.rows)
         return self
 
     def inverse(self, vx: float, vy: float, wz: float) -> tuple[float, float, float, float]:

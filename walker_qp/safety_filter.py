@@ -390,6 +390,7 @@ class QPBuilder:
         self.tunnel_active = False
         #: this cycle's tunnel-law gains c_x, c_y [N s/m] (slack in newtons = c * sigma)
         self.tunnel_c = np.zeros(2)
+        self.tunnel_c_floats = (0.0, 0.0)  # the same two numbers as floats
         self._sigma_w_off = self.rho * q.weight_xy if self.rho_n is None else 1.0
         # constant parts of the layout, written once: the wheel box bounds and the
         # free tunnel/polygon rows (rows 4.. hold zeros and infinite bounds while off)
@@ -453,6 +454,7 @@ class QPBuilder:
                 u[TUNNEL_ROWS.start :] = INF
                 P[3, 3] = P[4, 4] = self._sigma_w_off
                 self.tunnel_c[:] = 0.0
+                self.tunnel_c_floats = (0.0, 0.0)
         if not active:
             return pr
         assert tunnel is not None
@@ -466,6 +468,7 @@ class QPBuilder:
         # tunnel law, soft, divided by its gain c (eq 7.26-7.27): R u_xy - sigma = rhs / c
         cx, cy = tunnel_gain(m0, b0, bx, kx, dt), tunnel_gain(m0, b0, by, ky, dt)
         self.tunnel_c[0], self.tunnel_c[1] = cx, cy
+        self.tunnel_c_floats = (cx, cy)
         if self.rho_n is None:
             P[3, 3] = P[4, 4] = self.rho * wx * tunnel.ramp
         else:  # deprecated newton weight: 1/2 rho_N |s|^2 = 1/2 rho_N c^2 |sigma|^2, exactly
@@ -612,19 +615,32 @@ class SafetyFilter:
         self.tol = cfg.limits.hard_row_tolerance
         self.decel_step = cfg.control.decel_mps2 * cfg.dt_s
         self.last_problem: Problem | None = None
+        self._x: list[float] = []  # the last judged point, as floats
         self.stats = FilterStats()
         self.warm_up()
 
     def warm_up(self) -> None:
-        """Solve one dummy problem so the backends' one-off setup is not paid in a real cycle."""
+        """Solve a dummy problem so the backends' one-off costs are not paid in a real cycle.
+
+        The primary solves it twice: the first solve sets its workspace up, the second takes the
+        update path every real cycle takes, whose first call on a new workspace costs several times
+        a warm one (measured on DAQP, 200 Hz default run, load 2: the first real cycle's solve
+        ~80-140 us of CPU with one dummy solve, ~10-40 us with two; a solve CPU time of 878 us on
+        an early cycle was once rejected on the 500 us deadline).  The dummy's optimum is the
+        origin with no constraint active, so the second solve leaves the workspace's warm start as
+        the first did (``benchmarks/records_bitwise.py``: the same numbers).  The secondary is
+        warmed once per call, as before: it is solved at construction and again at each
+        :meth:`walker_qp.controller.Controller.reset`, which does not reset it.
+        """
         t = np.zeros((4, 3))
         t[:, 0] = 1.0
-        for b in (self.backend, self.secondary):
+        for b, times in ((self.backend, 2), (self.secondary, 1)):
             if b is None:
                 continue
             try:
                 with silenced_c_stdout():
-                    b.solve(self.builder.build(np.zeros(3), np.zeros(3), t, None))
+                    for _ in range(times):
+                        b.solve(self.builder.build(np.zeros(3), np.zeros(3), t, None))
             except Exception:
                 pass
 
@@ -647,14 +663,16 @@ class SafetyFilter:
             sol = backend.solve(problem)
         except Exception as e:  # a backend bug must not escape the control loop
             return None, f"solver exception: {type(e).__name__}: {e}"
-        res.solve_us += sol.total_time * 1e6
+        spent = sol.total_time
+        res.solve_us += spent * 1e6
         res.iterations, res.status = sol.iterations, sol.status
         if not sol.found:
             return sol, f"solver failed: {sol.status}"
-        if not all(map(math.isfinite, sol.x.tolist())):
+        xs = self._x = sol.x.tolist()  # the point as floats: the accepted path reads it (filter)
+        if not all(map(math.isfinite, xs)):
             return sol, "non-finite solution"
-        if sol.total_time > budget_s:
-            return sol, f"deadline: {sol.total_time * 1e6:.0f} us > {budget_s * 1e6:.0f} us"
+        if spent > budget_s:
+            return sol, f"deadline: {spent * 1e6:.0f} us > {budget_s * 1e6:.0f} us"
         viol = self.builder.hard.violation(sol.x)  # = solvers.base.halfspace_violation on the hard rows
         res.hard_violation = max(viol, 0.0)
         if not viol <= self.tol:  # NaN included
@@ -709,8 +727,10 @@ class SafetyFilter:
             res.slack_n = np.zeros(2)
         else:
             assert sol is not None
-            u_cmd = np.array(sol.x[:3])
-            res.slack_n = b.slack_n(sol.x[3:5])
+            xs = self._x  # sol.x as floats (_judge): the same numbers as np.array(sol.x[:3]), b.slack_n(sol.x[3:5])
+            u_cmd = np.array(xs[:3])
+            c0, c1 = b.tunnel_c_floats
+            res.slack_n = np.array([c0 * xs[3], c1 * xs[4]])
         res.command, res.scale = b.hard.enforce(u_cmd)  # = enforce_hard_limits(u_cmd, t, w_max, problem)
         return res
 
