@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from walker_qp.config import EstimatorConfig, SensorConfig
-from walker_qp.kinematics import PACK3, CasterFrame, Kinematics, baseline_rotation
+from walker_qp.kinematics import PACK3, CasterFrame, Kinematics, baseline_turn, pivot_displacements
 
 if TYPE_CHECKING:  # filterpy is imported where a filterpy filter is built: its package pulls in
     # scipy.stats (about 0.4 s of the run's start-up) and the hot path never needs it
@@ -577,11 +577,16 @@ class Odometry:
         # grows through the caster angles in U-turns (issue 11: 125 deg on a validation session).
         # At the interval's mid caster angles: the start angles carry the last reading's error, which
         # this interval's increment carries with the opposite sign, and their product is a heading bias.
-        jw, bl, dinv = self._jw, self._baseline, self._d_inv
+        # (kinematics.baseline_rotation at three pairs of angles: the pivot displacements once, and at
+        # the start angles the frame's cos and sin, computed when it was set at them)
+        bl, dinv = self._baseline, self._d_inv
         h1, h2 = 0.5 * (d0 - d1) * dinv, 0.5 * (d2 - d3) * dinv
-        dpsi = baseline_rotation(a1, a2, d0, d1, d2, d3, jw, bl)
+        lx1, ly1, lx2, ly2 = pivot_displacements(d0, d1, d2, d3, self._jw)
+        dpsi = baseline_turn(*fr.cs, lx1, ly1, lx2, ly2, bl)
+        cos, sin = math.cos, math.sin
         for _ in range(MID_ANGLE_ITERATIONS):
-            dpsi = baseline_rotation(a1 + h1 - 0.5 * dpsi, a2 + h2 - 0.5 * dpsi, d0, d1, d2, d3, jw, bl)
+            m1, m2 = a1 + h1 - 0.5 * dpsi, a2 + h2 - 0.5 * dpsi
+            dpsi = baseline_turn(cos(m1), sin(m1), cos(m2), sin(m2), lx1, ly1, lx2, ly2, bl)
         x, y, psi = self.pose.tolist()
         psi_mid = psi + 0.5 * dpsi
         c, s = math.cos(psi_mid), math.sin(psi_mid)

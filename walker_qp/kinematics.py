@@ -115,12 +115,19 @@ def wheel_rows(
     flattened row-major.  Scalar arithmetic: a 4 x 3 product is cheaper in floats
     than in numpy calls, and it allocates no arrays.
     """
+    return wheel_rows_cs(
+        math.cos(alpha1_rad), math.sin(alpha1_rad), math.cos(alpha2_rad), math.sin(alpha2_rad), jw_inv, platform
+    )
+
+
+def wheel_rows_cs(
+    c: float, s: float, c2: float, s2: float, jw_inv: tuple[float, ...], platform: tuple[float, ...]
+) -> tuple[float, ...]:
+    """:func:`wheel_rows` from ``cos``, ``sin`` of ``alpha_1`` and of ``alpha_2`` (computed once by the caller)."""
     j00, j01, j10, j11 = jw_inv
     p = platform
-    c, s = math.cos(alpha1_rad), math.sin(alpha1_rad)
     # rows of J_w^{-1} R^T, R^T = [[c, s], [-s, c]], times the pivot's two rows of P
     k00, k01, k10, k11 = j00 * c - j01 * s, j00 * s + j01 * c, j10 * c - j11 * s, j10 * s + j11 * c
-    c2, s2 = math.cos(alpha2_rad), math.sin(alpha2_rad)
     m00, m01, m10, m11 = j00 * c2 - j01 * s2, j00 * s2 + j01 * c2, j10 * c2 - j11 * s2, j10 * s2 + j11 * c2
     return (
         k00 * p[0] + k01 * p[3],
@@ -222,6 +229,8 @@ class CasterFrame:
         self.kin = kin
         self.t = np.zeros((4, 3))  # C-contiguous: written by PACK12
         self.alphas_rad = (math.nan, math.nan)
+        #: ``cos``, ``sin`` of ``alpha_1``, then of ``alpha_2`` (the odometry's next interval starts here)
+        self.cs = (math.nan, math.nan, math.nan, math.nan)
         self.rows: tuple[float, ...] = ()
         self.pinv_rows: tuple[float, ...] = ()
 
@@ -229,7 +238,8 @@ class CasterFrame:
         """Rebuild at these caster angles (no-op when they have not changed)."""
         if (alpha1_rad, alpha2_rad) != self.alphas_rad:
             self.alphas_rad = (alpha1_rad, alpha2_rad)
-            self.rows = wheel_rows(alpha1_rad, alpha2_rad, self.kin.jw_inv_rows, self.kin.platform_rows)
+            cs = self.cs = (math.cos(alpha1_rad), math.sin(alpha1_rad), math.cos(alpha2_rad), math.sin(alpha2_rad))
+            self.rows = wheel_rows_cs(*cs, self.kin.jw_inv_rows, self.kin.platform_rows)
             self.pinv_rows = left_inverse_rows(self.rows)
             PACK12(self.t, 0, *self.rows)
         return self
@@ -287,13 +297,42 @@ def baseline_rotation(
     part of that along-baseline inconsistency becomes yaw rate, and the heading
     error then feeds back into itself through the caster angles (issue 11).
     """
+    lx1, ly1, lx2, ly2 = pivot_displacements(d0, d1, d2, d3, jw)
+    return baseline_turn(
+        math.cos(alpha1_rad),
+        math.sin(alpha1_rad),
+        math.cos(alpha2_rad),
+        math.sin(alpha2_rad),
+        lx1,
+        ly1,
+        lx2,
+        ly2,
+        baseline_m,
+    )
+
+
+def pivot_displacements(d0: float, d1: float, d2: float, d3: float, jw: tuple[float, ...]) -> tuple[float, ...]:
+    """Each pivot's displacement in its ASOC frame, ``J_w [d_i1, d_i2]`` (eq 4.1 over one interval):
+    ``(x'_1, y'_1, x'_2, y'_2)`` [m]."""
     j00, j01, j10, j11 = jw
+    return j00 * d0 + j01 * d1, j10 * d0 + j11 * d1, j00 * d2 + j01 * d3, j10 * d2 + j11 * d3
+
+
+def baseline_turn(
+    c1: float,
+    s1: float,
+    c2: float,
+    s2: float,
+    lx1: float,
+    ly1: float,
+    lx2: float,
+    ly2: float,
+    baseline_m: tuple[float, float],
+) -> float:
+    """:func:`baseline_rotation` from ``cos``, ``sin`` of the caster angles and the
+    :func:`pivot_displacements` (the odometry evaluates it at three pairs of angles a cycle)."""
     bx, by = baseline_m
-    # pivot displacements in the ASOC frames (eq 4.1), then in the base frame (eq 4.2)
-    lx1, ly1 = j00 * d0 + j01 * d1, j10 * d0 + j11 * d1
-    lx2, ly2 = j00 * d2 + j01 * d3, j10 * d2 + j11 * d3
-    c1, s1 = math.cos(alpha1_rad), math.sin(alpha1_rad)
-    c2, s2 = math.cos(alpha2_rad), math.sin(alpha2_rad)
+    # the pivot displacements in the base frame (eq 4.2), their difference across the baseline
     ddx = (c2 * lx2 - s2 * ly2) - (c1 * lx1 - s1 * ly1)
     ddy = (s2 * lx2 + c2 * ly2) - (s1 * lx1 + c1 * ly1)
     return (bx * ddy - by * ddx) / (bx * bx + by * by)
