@@ -220,6 +220,12 @@ class Controller:
             banks.insert(0, self.encoders.bank)
         self._predict = SharedPrediction(banks).predict if banks else None
         self._z = np.zeros(3)  # the torso filter's reading, reused every cycle
+        # the estimates' views handed on each cycle: a bank's state array is never replaced (filterpy's
+        # reference estimator makes a new one at each reset: its views are made each cycle)
+        es, ts = self.estimator.state, self.torso.state
+        self._views = (
+            (es[:2, 0], es[:2, 1], es[:2, 2], ts[:2, 0], ts[:2, 1], ts[:2, 2]) if kalman == "schedule" else None
+        )
         # views handed to the trigger each cycle (a trigger reads its inputs within the cycle, keeps no view)
         self._z_xy = self._z[:2]
         self._pose_xy = self.odometry.pose[:2]
@@ -433,7 +439,6 @@ class Controller:
         x, y, psi = pose.tolist()
         e = self.estimator.correct((x, y, psi))  # p, v, a of x, then of y, then of psi
         est_t = [e[0::3], e[1::3], e[2::3]]  # rows p, v, a; columns x, y, psi
-        est = self.estimator.state
         heading, yaw_rate = e[6], e[7]
         c, s = math.cos(heading), math.sin(heading)
         fx, fy = wrench[0], wrench[1]
@@ -449,19 +454,22 @@ class Controller:
             self.torso.reset(z)
         tf = self.torso.correct(zt)
         tor_t = [tf[0::3], tf[1::3], tf[2::3]]
-        torso = self.torso.state
         marks[3] = time.perf_counter()
-        pos = est[:2, 0]
+        views = self._views
+        if views is None:
+            est, torso = self.estimator.state, self.torso.state
+            views = (est[:2, 0], est[:2, 1], est[:2, 2], torso[:2, 0], torso[:2, 1], torso[:2, 2])
+        pos = views[0]
         if self._zone:  # eq 7.1: the walker's own displacement
-            inputs = TriggerInputs(meas.t_s, self.dt_s, pos, est[:2, 1], est[:2, 2], heading, yaw_rate)
+            inputs = TriggerInputs(meas.t_s, self.dt_s, pos, views[1], views[2], heading, yaw_rate)
         else:
             # the raw reading too (NaN while the force is invalid: a zeroed force is no evidence of a fall)
             inputs = TriggerInputs(
                 meas.t_s,
                 self.dt_s,
-                torso[:2, 0],
-                torso[:2, 1],
-                torso[:2, 2],
+                views[3],
+                views[4],
+                views[5],
                 tor_t[0][2],
                 tor_t[1][2],
                 (up0, up1, up2 * self._lever_m),
