@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from scipy.linalg import expm
 
 from walker_qp.config import PlantConfig, SensorConfig
-from walker_qp.kinematics import Kinematics, caster_rate, left_inverse_rows, wheel_rows
+from walker_qp.kinematics import Kinematics, caster_rate, left_inverse_rows, wheel_rows, wheel_rows_cs
 
 Array = NDArray[np.float64]
 
@@ -248,7 +248,8 @@ class WalkerPlant:
             e1 = r[3] * tx + r[4] * ty + r[5] * tz
             e2 = r[6] * tx + r[7] * ty + r[8] * tz
             e3 = r[9] * tx + r[10] * ty + r[11] * tz
-            m = wheel_rows(a1 + h * caster_rate(e0, e1, d, tz), a2 + h * caster_rate(e2, e3, d, tz), jw, pl)
+            m1, m2 = a1 + h * caster_rate(e0, e1, d, tz), a2 + h * caster_rate(e2, e3, d, tz)
+            m = wheel_rows_cs(cos(m1), sin(m1), cos(m2), sin(m2), jw, pl)  # = wheel_rows(m1, m2, jw, pl)
             dw0 = (m[0] * tx + m[1] * ty + m[2] * tz) * dt
             dw1 = (m[3] * tx + m[4] * ty + m[5] * tz) * dt
             dw2 = (m[6] * tx + m[7] * ty + m[8] * tz) * dt
@@ -257,7 +258,7 @@ class WalkerPlant:
             n1, n2 = a1 + caster_rate(dw0, dw1, d, dpsi), a2 + caster_rate(dw2, dw3, d, dpsi)
             if n1 != a1 or n2 != a2:  # T(alpha) and its left inverse once per caster state
                 a1, a2 = n1, n2
-                r = wheel_rows(a1, a2, jw, pl)
+                r = wheel_rows_cs(cos(a1), sin(a1), cos(a2), sin(a2), jw, pl)
                 q = left_inverse_rows(r)
             p0, p1, p2, p3 = p0 + dw0, p1 + dw1, p2 + dw2, p3 + dw3
             if add is not None:

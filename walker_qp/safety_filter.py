@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 import operator
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -50,6 +51,7 @@ from solvers import Backend, Problem
 from solvers.base import INF, halfspace_violation, silenced_c_stdout, timed
 from walker_qp.config import WalkerConfig
 from walker_qp.errors import ConfigError, SolverNotAvailableError
+from walker_qp.kinematics import PACK3
 from walker_qp.log import logger
 from walker_qp.tunnel import (
     closed_form_velocity,
@@ -255,6 +257,8 @@ class HardRows:
         # views made once: of the problem's rows, and of these arrays per row count in use
         self._a_w, self._a_p, self._up_p = a[wheel_rows], a[poly_rows], up[poly_rows]
         self._g_up, self._g_lo, self._g_p = self.g[:nw], self.g[nw : 2 * nw], self.g[2 * nw :]
+        self._a_w_flat = self._a_w.reshape(-1)  # a view: the wheel rows are whole rows of A
+        self._pack_w = struct.Struct(f"{2 * self._a_w_flat.size}d").pack_into
         self._h_p, self._d_p, self._hm_p = self.h[2 * nw :], self._denom[2 * nw :], self._hm[2 * nw :]
         self._poly0 = poly_rows.start
         self._hard = problem.hard_rows
@@ -289,8 +293,10 @@ class HardRows:
             and problem.hard_rows is arrays[3]
         ):  # the views would be stale: refuse (the controller then stops safely) rather than guard old rows
             raise ValueError("HardRows reads the arrays of the builder's problem it was made for")
-        self._g_up[...] = self._a_w
-        np.negative(self._a_w, out=self._g_lo)
+        # the wheel rows' upper then lower sides, G[:2 nw] = [A_w; -A_w]: one write of their floats
+        # (numpy's copy and negation are exact, as a float's unary minus is)
+        a = self._a_w_flat.tolist()
+        self._pack_w(self.g, 0, *a, *map(operator.neg, a))
         hard = self._hard
         k = self._base
         if hard is not None and hard[self._poly0]:  # the faces are hard together (the tunnel is on)
@@ -344,6 +350,16 @@ class HardRows:
         if not any(map(operator.gt, self._gxk.tolist(), self._hm_rows)):  # = np.any(g @ u > (1 - m) h)
             return u, 1.0
         return scale_into(u, self._g3, self._h, self.margin)  # a limit binds (rare): the ratio test itself
+
+
+def floats(v: Any) -> list[float]:
+    """``np.asarray(v, dtype=float).tolist()``, without the conversion call for a float64 array."""
+    if type(v) is np.ndarray and v.dtype is _F64:
+        return v.tolist()  # type: ignore[no-any-return]
+    return np.asarray(v, dtype=float).tolist()  # type: ignore[no-any-return]
+
+
+_F64 = np.dtype(np.float64)
 
 
 class QPBuilder:
@@ -402,8 +418,8 @@ class QPBuilder:
         pr.P[3, 3] = pr.P[4, 4] = self._sigma_w_off
         self._w = tuple(float(w) for w in self.w_diag)
         # preallocated views and scratch arrays of the hot path (build() allocates no arrays)
-        self._q_u = pr.q[:3]
         self._a_wheel = pr.A[WHEEL_ROWS, :3]
+        self._a_rows = tuple(i * pr.A.strides[0] for i in range(WHEEL_ROWS.start, WHEEL_ROWS.stop))  # byte offsets
         self._a_poly_x, self._a_poly_y = pr.A[self.poly_rows, 0], pr.A[self.poly_rows, 1]
         self._u_poly = pr.u[self.poly_rows]
         self._gd = np.zeros((2, 3))  # [diag(b + K dt) R(psi) | K (p - p*)]: support force = G u_xy + d
@@ -412,12 +428,18 @@ class QPBuilder:
         self._nsq = self.normals**2
         self._g2 = np.zeros(2)
         self.poly_row_norm = np.zeros(self.sides)
-        self._neg_w = -self.w_diag
-        self._tmp3 = np.zeros(3)
+        self._neg_w_floats = tuple((-self.w_diag).tolist())
         #: this cycle's hard half-spaces, read off the problem once per cycle by the safety filter
         self.hard = HardRows(pr, WHEEL_ROWS, self.poly_rows)
 
-    def build(self, u_ref: Array, u_prev: Array, t: Array, tunnel: TunnelInputs | None) -> Problem:
+    def build(
+        self,
+        u_ref: Array,
+        u_prev: Array,
+        t: Array,
+        tunnel: TunnelInputs | None,
+        t_rows: tuple[float, ...] | None = None,
+    ) -> Problem:
         """Fill the QP for this cycle and return it (the same object every cycle).
 
         Parameters
@@ -430,6 +452,9 @@ class QPBuilder:
             Wheel matrix ``T(alpha)`` (4, 3) at the current caster angles.
         tunnel
             Tunnel inputs, or None while the tunnel is off.
+        t_rows
+            The 12 entries of ``t`` as floats, row-major, when the caller has them
+            (:attr:`walker_qp.kinematics.CasterFrame.rows`): written without a numpy copy.
         """
         pr = self.problem
         P, A, l, u = pr.P, pr.A, pr.l, pr.u
@@ -437,12 +462,24 @@ class QPBuilder:
         lam = self.smoothing
         wx, wy, wz = self._w
         P[0, 0], P[1, 1], P[2, 2] = wx + lam, wy + lam, wz + lam
-        np.multiply(self._neg_w, u_ref, out=self._q_u)
+        # in floats, numpy's operations (-W) * u_ref, u_prev * (-lambda) and their sum, into q[:3]
+        nw0, nw1, nw2 = self._neg_w_floats
+        r0, r1, r2 = floats(u_ref)
         if lam:
-            np.multiply(u_prev, -lam, out=self._tmp3)
-            self._q_u += self._tmp3
+            p0, p1, p2 = floats(u_prev)
+            nl = -lam
+            PACK3(pr.q, 0, nw0 * r0 + p0 * nl, nw1 * r1 + p1 * nl, nw2 * r2 + p2 * nl)
+        else:
+            PACK3(pr.q, 0, nw0 * r0, nw1 * r1, nw2 * r2)
         # wheel box (hard, always): -w_max <= T u <= w_max (bounds are constant)
-        self._a_wheel[...] = t
+        if t_rows is None:
+            self._a_wheel[...] = t
+        else:  # the same numbers, row by row into A's first three columns
+            a = self._a_rows
+            PACK3(A, a[0], *t_rows[0:3])
+            PACK3(A, a[1], *t_rows[3:6])
+            PACK3(A, a[2], *t_rows[6:9])
+            PACK3(A, a[3], *t_rows[9:12])
         active = tunnel is not None and tunnel.ramp > 0.0
         if active != self.tunnel_active:
             self.tunnel_active = active
@@ -680,7 +717,13 @@ class SafetyFilter:
         return sol, ""
 
     def filter(
-        self, u_ref: Array, u_prev: Array, t: Array, tunnel: TunnelInputs | None, candidate: Array | None = None
+        self,
+        u_ref: Array,
+        u_prev: Array,
+        t: Array,
+        tunnel: TunnelInputs | None,
+        candidate: Array | None = None,
+        t_rows: tuple[float, ...] | None = None,
     ) -> FilterResult:
         """Solve this cycle's QP and return a command that satisfies the hard rows.
 
@@ -688,10 +731,12 @@ class SafetyFilter:
         ----------
         candidate
             What the fallback steers to (default: :meth:`fallback_target`).
+        t_rows
+            ``t``'s entries as floats (:meth:`QPBuilder.build`), when the caller has them.
         """
         b = self.builder
         t0 = time.perf_counter()
-        problem = b.build(u_ref, u_prev, t, tunnel)
+        problem = b.build(u_ref, u_prev, t, tunnel, t_rows)
         t1 = time.perf_counter()
         self.last_problem = problem
         res = FilterResult(command=_PENDING, source="qp", build_us=(t1 - t0) * 1e6, slack_n=_PENDING)
