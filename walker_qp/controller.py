@@ -513,7 +513,7 @@ class Controller:
             tunnel = self._tunnel_inputs(pos.copy(), np.array(vel_cmd_world), np.array(force_world), heading)
         t = odo.frame.t  # T at the caster angles now, built once by the odometry
         marks[5] = time.perf_counter()
-        res = self.filter.filter(u_ref, self.u_prev, t, tunnel, t_rows=odo.frame.rows)
+        res = self.filter.filter(u_ref, self.u_prev, t, tunnel)
         marks[6] = time.perf_counter()
         if res.source == "secondary":  # counted by reason in self.filter.stats
             self.log.warning("secondary", "QP primary rejected (%s); second solver's command used", res.reason)

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import math
 import operator
-import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -257,8 +256,6 @@ class HardRows:
         # views made once: of the problem's rows, and of these arrays per row count in use
         self._a_w, self._a_p, self._up_p = a[wheel_rows], a[poly_rows], up[poly_rows]
         self._g_up, self._g_lo, self._g_p = self.g[:nw], self.g[nw : 2 * nw], self.g[2 * nw :]
-        self._a_w_flat = self._a_w.reshape(-1)  # a view: the wheel rows are whole rows of A
-        self._pack_w = struct.Struct(f"{2 * self._a_w_flat.size}d").pack_into
         self._h_p, self._d_p, self._hm_p = self.h[2 * nw :], self._denom[2 * nw :], self._hm[2 * nw :]
         self._poly0 = poly_rows.start
         self._hard = problem.hard_rows
@@ -293,10 +290,8 @@ class HardRows:
             and problem.hard_rows is arrays[3]
         ):  # the views would be stale: refuse (the controller then stops safely) rather than guard old rows
             raise ValueError("HardRows reads the arrays of the builder's problem it was made for")
-        # the wheel rows' upper then lower sides, G[:2 nw] = [A_w; -A_w]: one write of their floats
-        # (numpy's copy and negation are exact, as a float's unary minus is)
-        a = self._a_w_flat.tolist()
-        self._pack_w(self.g, 0, *a, *map(operator.neg, a))
+        self._g_up[...] = self._a_w
+        np.negative(self._a_w, out=self._g_lo)
         hard = self._hard
         k = self._base
         if hard is not None and hard[self._poly0]:  # the faces are hard together (the tunnel is on)
@@ -419,7 +414,6 @@ class QPBuilder:
         self._w = tuple(float(w) for w in self.w_diag)
         # preallocated views and scratch arrays of the hot path (build() allocates no arrays)
         self._a_wheel = pr.A[WHEEL_ROWS, :3]
-        self._a_rows = tuple(i * pr.A.strides[0] for i in range(WHEEL_ROWS.start, WHEEL_ROWS.stop))  # byte offsets
         self._a_poly_x, self._a_poly_y = pr.A[self.poly_rows, 0], pr.A[self.poly_rows, 1]
         self._u_poly = pr.u[self.poly_rows]
         self._gd = np.zeros((2, 3))  # [diag(b + K dt) R(psi) | K (p - p*)]: support force = G u_xy + d
@@ -432,14 +426,7 @@ class QPBuilder:
         #: this cycle's hard half-spaces, read off the problem once per cycle by the safety filter
         self.hard = HardRows(pr, WHEEL_ROWS, self.poly_rows)
 
-    def build(
-        self,
-        u_ref: Array,
-        u_prev: Array,
-        t: Array,
-        tunnel: TunnelInputs | None,
-        t_rows: tuple[float, ...] | None = None,
-    ) -> Problem:
+    def build(self, u_ref: Array, u_prev: Array, t: Array, tunnel: TunnelInputs | None) -> Problem:
         """Fill the QP for this cycle and return it (the same object every cycle).
 
         Parameters
@@ -452,9 +439,6 @@ class QPBuilder:
             Wheel matrix ``T(alpha)`` (4, 3) at the current caster angles.
         tunnel
             Tunnel inputs, or None while the tunnel is off.
-        t_rows
-            The 12 entries of ``t`` as floats, row-major, when the caller has them
-            (:attr:`walker_qp.kinematics.CasterFrame.rows`): written without a numpy copy.
         """
         pr = self.problem
         P, A, l, u = pr.P, pr.A, pr.l, pr.u
@@ -472,14 +456,7 @@ class QPBuilder:
         else:
             PACK3(pr.q, 0, nw0 * r0, nw1 * r1, nw2 * r2)
         # wheel box (hard, always): -w_max <= T u <= w_max (bounds are constant)
-        if t_rows is None:
-            self._a_wheel[...] = t
-        else:  # the same numbers, row by row into A's first three columns
-            a = self._a_rows
-            PACK3(A, a[0], *t_rows[0:3])
-            PACK3(A, a[1], *t_rows[3:6])
-            PACK3(A, a[2], *t_rows[6:9])
-            PACK3(A, a[3], *t_rows[9:12])
+        self._a_wheel[...] = t
         active = tunnel is not None and tunnel.ramp > 0.0
         if active != self.tunnel_active:
             self.tunnel_active = active
@@ -717,13 +694,7 @@ class SafetyFilter:
         return sol, ""
 
     def filter(
-        self,
-        u_ref: Array,
-        u_prev: Array,
-        t: Array,
-        tunnel: TunnelInputs | None,
-        candidate: Array | None = None,
-        t_rows: tuple[float, ...] | None = None,
+        self, u_ref: Array, u_prev: Array, t: Array, tunnel: TunnelInputs | None, candidate: Array | None = None
     ) -> FilterResult:
         """Solve this cycle's QP and return a command that satisfies the hard rows.
 
@@ -731,12 +702,10 @@ class SafetyFilter:
         ----------
         candidate
             What the fallback steers to (default: :meth:`fallback_target`).
-        t_rows
-            ``t``'s entries as floats (:meth:`QPBuilder.build`), when the caller has them.
         """
         b = self.builder
         t0 = time.perf_counter()
-        problem = b.build(u_ref, u_prev, t, tunnel, t_rows)
+        problem = b.build(u_ref, u_prev, t, tunnel)
         t1 = time.perf_counter()
         self.last_problem = problem
         res = FilterResult(command=_PENDING, source="qp", build_us=(t1 - t0) * 1e6, slack_n=_PENDING)
