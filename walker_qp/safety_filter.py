@@ -50,7 +50,6 @@ from solvers import Backend, Problem
 from solvers.base import INF, halfspace_violation, silenced_c_stdout, timed
 from walker_qp.config import WalkerConfig
 from walker_qp.errors import ConfigError, SolverNotAvailableError
-from walker_qp.kinematics import PACK3
 from walker_qp.log import logger
 from walker_qp.tunnel import (
     closed_form_velocity,
@@ -347,16 +346,6 @@ class HardRows:
         return scale_into(u, self._g3, self._h, self.margin)  # a limit binds (rare): the ratio test itself
 
 
-def floats(v: Any) -> list[float]:
-    """``np.asarray(v, dtype=float).tolist()``, without the conversion call for a float64 array."""
-    if type(v) is np.ndarray and v.dtype is _F64:
-        return v.tolist()  # type: ignore[no-any-return]
-    return np.asarray(v, dtype=float).tolist()  # type: ignore[no-any-return]
-
-
-_F64 = np.dtype(np.float64)
-
-
 class QPBuilder:
     """Writes the per-cycle QP into preallocated arrays (no allocation per cycle).
 
@@ -413,6 +402,7 @@ class QPBuilder:
         pr.P[3, 3] = pr.P[4, 4] = self._sigma_w_off
         self._w = tuple(float(w) for w in self.w_diag)
         # preallocated views and scratch arrays of the hot path (build() allocates no arrays)
+        self._q_u = pr.q[:3]
         self._a_wheel = pr.A[WHEEL_ROWS, :3]
         self._a_poly_x, self._a_poly_y = pr.A[self.poly_rows, 0], pr.A[self.poly_rows, 1]
         self._u_poly = pr.u[self.poly_rows]
@@ -422,7 +412,8 @@ class QPBuilder:
         self._nsq = self.normals**2
         self._g2 = np.zeros(2)
         self.poly_row_norm = np.zeros(self.sides)
-        self._neg_w_floats = tuple((-self.w_diag).tolist())
+        self._neg_w = -self.w_diag
+        self._tmp3 = np.zeros(3)
         #: this cycle's hard half-spaces, read off the problem once per cycle by the safety filter
         self.hard = HardRows(pr, WHEEL_ROWS, self.poly_rows)
 
@@ -446,15 +437,10 @@ class QPBuilder:
         lam = self.smoothing
         wx, wy, wz = self._w
         P[0, 0], P[1, 1], P[2, 2] = wx + lam, wy + lam, wz + lam
-        # in floats, numpy's operations (-W) * u_ref, u_prev * (-lambda) and their sum, into q[:3]
-        nw0, nw1, nw2 = self._neg_w_floats
-        r0, r1, r2 = floats(u_ref)
+        np.multiply(self._neg_w, u_ref, out=self._q_u)
         if lam:
-            p0, p1, p2 = floats(u_prev)
-            nl = -lam
-            PACK3(pr.q, 0, nw0 * r0 + p0 * nl, nw1 * r1 + p1 * nl, nw2 * r2 + p2 * nl)
-        else:
-            PACK3(pr.q, 0, nw0 * r0, nw1 * r1, nw2 * r2)
+            np.multiply(u_prev, -lam, out=self._tmp3)
+            self._q_u += self._tmp3
         # wheel box (hard, always): -w_max <= T u <= w_max (bounds are constant)
         self._a_wheel[...] = t
         active = tunnel is not None and tunnel.ramp > 0.0
