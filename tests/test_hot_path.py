@@ -204,3 +204,128 @@ def test_foh_is_computed_once_and_hands_out_fresh_copies() -> None:
     for got, want in zip(again, ref, strict=True):
         assert got.tobytes() == want.tobytes()
     assert foh(a, b, 2 * dt)[0].tobytes() != ref[0].tobytes()  # another period: another entry
+
+
+# -- issue #13 round 7: the float forms against the numpy forms they replace, bit for bit ---------
+
+
+def _numpy_bank_update(bank: KalmanBank, state: np.ndarray, k: int, z: np.ndarray) -> np.ndarray:
+    """The numpy form of :meth:`KalmanBank.update` before the float correction (issue #13 round 6)."""
+    axes = bank.axes
+    xp = np.dot(state, bank.ft)
+    hx = np.dot(xp, np.ascontiguousarray(bank.h.T))
+    innov = np.zeros((axes, axes))
+    np.subtract(z, hx.reshape(-1)[:: axes + 1], out=innov.reshape(-1)[:: axes + 1])
+    gain = bank.gains[k] if k < bank.schedule_steps else bank.steady_gain
+    return np.add(xp, np.dot(innov, gain))
+
+
+def test_kalman_correction_in_floats_is_the_numpy_form_bit_for_bit() -> None:
+    """:meth:`KalmanBank.correct` (the correction in floats) against ``x + diag(z - H F x) K`` in
+    numpy, through the gain schedule's transient and its steady state, with zero innovations
+    and signed zeros in the readings (the sign a zero takes must be numpy's too)."""
+    from walker_qp.config import SensorConfig
+    from walker_qp.estimation import EncoderFilter
+
+    cfg = EstimatorConfig()
+    tau = 0.1
+    rng = np.random.default_rng(13)
+    for dt in (0.001, 0.005):
+        banks = [
+            KalmanBank(cfg, dt),
+            KalmanBank(cfg, dt, noise=torso_noise(cfg, dt), h_rows=[np.array([1.0, tau, 0.0])] * 2 + [None]),
+            EncoderFilter(cfg, SensorConfig(), dt).bank,
+        ]
+        for bank in banks:
+            ref = bank.state.copy()
+            n = bank.schedule_steps + 340  # past the switch to the steady gain (the reset at 40 restarts it)
+            zs = rng.normal(0.0, 0.05, (n, bank.axes)).cumsum(axis=0)
+            zs[::7] = 0.0  # readings of exactly zero: zero innovations once the state is zero too
+            zs[3::11] = -0.0
+            for k in range(n):
+                if k == 40:  # a restart at zeros, as a reset does
+                    bank.reset()
+                    ref[...] = 0.0
+                want = _numpy_bank_update(bank, ref, bank.k, zs[k])
+                got = bank.correct(zs[k].tolist())
+                assert np.array(got).reshape(bank.axes, 3).tobytes() == want.tobytes(), f"dt {dt}, cycle {k}"
+                assert bank.state.tobytes() == want.tobytes()
+                ref = want
+            assert bank.k == bank.schedule_steps  # the steady gain was applied in the last 300 cycles
+
+
+def test_daqp_bounds_through_the_models_pointers_are_the_full_update() -> None:
+    """The DAQP backend hands the bounds to the model only when they are other arrays than the last
+    update's (issue #13): the model re-reads the same arrays, overwritten in place, through its
+    pointers.  Over the builder's cycles (its bounds change in place when the tunnel rows come and
+    go) that must be what a full update gives, to the bit and the iteration; it fails if a daqp
+    release copies the bounds at an update instead of pointing to them."""
+    import solvers
+    from walker_qp.analysis.reference_qp import random_inputs
+    from walker_qp.safety_filter import QPBuilder
+
+    cfg = WalkerConfig()
+    rng = np.random.default_rng(21)
+    builder = QPBuilder(cfg)
+    lean, full = solvers.get_backend("daqp"), solvers.get_backend("daqp")
+    skipped = 0
+    kinds = ("free", "tunnel", "slip", "slip", "wheel", "ramp", "tunnel", "zone", "free")
+    for i in range(300):
+        u_ref, u_prev, t, tunnel, _ = random_inputs(rng, cfg, kinds[i % len(kinds)])
+        p = builder.build(u_ref, u_prev, t, tunnel)  # the same arrays every cycle, bounds in place
+        skipped += lean._bounds_from is not None and p.u is lean._bounds_from[0]
+        a = lean.solve(p)
+        full._bounds_from = None  # the full update: the bounds handed over again
+        b = full.solve(p)
+        assert a.found == b.found and a.iterations == b.iterations, i
+        assert a.x.tobytes() == b.x.tobytes(), i
+    assert skipped > 250  # the lean path was the one exercised
+
+
+def test_finite_point_is_isfinite_of_x_dot_x() -> None:
+    """:func:`solvers.daqp_backend.finite_point` against ``math.isfinite(x @ x)``, edge cases included."""
+    import math
+
+    from solvers.daqp_backend import finite_point
+
+    big = [1e149, 9.99e149, 1e150, 1e154, 1.4e154, 1e200, 1e308]
+    cases = [np.zeros(5), np.array([1.0, -2.0, 3.0, 0.0, -0.0])]
+    cases += [np.array([v, 0.0, 0.0]) for v in big] + [np.array([v, -v, v, v, v]) for v in big]
+    cases += [np.array([math.nan, 0.0]), np.array([math.inf, 1.0]), np.array([-math.inf]), np.array([1.0, math.nan])]
+    rng = np.random.default_rng(5)
+    cases += [rng.normal(0.0, 10.0 ** rng.uniform(-3, 160), 5) for _ in range(400)]
+    with np.errstate(over="ignore"):
+        for x in cases:
+            assert finite_point(x) == math.isfinite(x @ x), x
+
+
+def test_warm_up_changes_no_number() -> None:
+    """The safety filter's warm-up solves the dummy problem twice with the primary (the second on
+    the update path, issue #13): the same commands and iterations, cycle by cycle, as with the one
+    solve before it."""
+    from sim.backend import InMemoryBackend
+    from sim.scenario import shipped
+    from solvers.base import silenced_c_stdout
+
+    t = np.zeros((4, 3))
+    t[:, 0] = 1.0
+
+    cfg = merge(WalkerConfig(), {"qp": {"solve_deadline_us": 1e6}})
+    runs = []
+    for once in (False, True):
+        for solver in ("daqp", "osqp"):
+            c = merge(cfg, {"qp": {"solver": solver}})
+            ctl = Controller(c, make_solver(c))
+            if once:  # the primary as the warm-up left it before: set up by one dummy solve
+                ctl.solver.reset()
+                with silenced_c_stdout():
+                    ctl.solver.solve(ctl.filter.builder.build(np.zeros(3), np.zeros(3), t, None))
+            be = InMemoryBackend(c, shipped("fall_S1"))
+            meas = be.reset()
+            rows = []
+            for _ in range(900):
+                cmd = ctl.step(meas)
+                rows.append((*ctl.record["u_cmd"], ctl.record["qp_iterations"]))
+                meas = be.step(cmd)
+            runs.append(np.array(rows))
+    assert runs[0].tobytes() == runs[2].tobytes() and runs[1].tobytes() == runs[3].tobytes()
