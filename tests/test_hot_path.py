@@ -329,3 +329,28 @@ def test_warm_up_changes_no_number() -> None:
                 meas = be.step(cmd)
             runs.append(np.array(rows))
     assert runs[0].tobytes() == runs[2].tobytes() and runs[1].tobytes() == runs[3].tobytes()
+
+
+def test_loop_warm_up_before_the_first_cycle_changes_no_number() -> None:
+    """``run_loop`` warms the primary solver once more after the backend's start-up
+    (:meth:`Controller.warm_up`): its records are those of a loop without it, and a controller
+    that has stepped is not warmed again (its solver's warm start is a real solve's)."""
+    from sim.backend import InMemoryBackend
+    from sim.scenario import shipped
+    from walker_qp.loop import run_loop
+
+    cfg = merge(WalkerConfig(), {"qp": {"solve_deadline_us": 1e6}})
+    sc = shipped("fall_S1")
+    ctl = Controller(cfg, make_solver(cfg))
+    recs, _ = run_loop(cfg, InMemoryBackend(cfg, sc), ctl, 700, log=None, keep_records=True)
+    assert not ctl.warm_up()  # it has stepped
+    plain = Controller(cfg, make_solver(cfg))
+    be = InMemoryBackend(cfg, sc)
+    meas = be.reset()
+    for k in range(700):
+        cmd = plain.step(meas)
+        r = plain.record
+        assert (r["u_cmd"], r["qp_iterations"]) == (recs[k]["u_cmd"], recs[k]["qp_iterations"]), k
+        meas = be.step(cmd)
+    plain.reset()
+    assert plain.warm_up()  # fresh again

@@ -266,6 +266,21 @@ class Controller:
         self.stats = ControllerStats()
         self.record: dict[str, Any] = {}
 
+    def warm_up(self) -> bool:
+        """Right before a loop's first cycle: the primary solver's update path once more (issue #13).
+
+        A backend's start-up (the CAN nodes' boot: SDO writes, NMT, threads) runs between the
+        controller's construction, whose warm-up set the solver up, and the first cycle, and leaves
+        the caches cold: the first real solve then cost ~85-220 us of CPU on the default run
+        (load 4) against ~20-60 us later.  Only a controller that has not stepped since its
+        :meth:`reset` is warmed (its solver holds the warm-up's dummy solution, which one more
+        dummy solve leaves as it is: the same numbers, ``tests/test_hot_path.py``); returns whether it was.
+        """
+        if self.stats.cycles or self.record:
+            return False
+        self.filter.warm_primary()
+        return True
+
     # -- validation -------------------------------------------------------------
     def _validate(self, meas: Measurement) -> tuple[list[float], list[float] | None, list[str]]:
         """The wrench (zeros if invalid) and the wheel positions (None if invalid) as floats, and the faults."""

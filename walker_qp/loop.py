@@ -107,6 +107,7 @@ def run_loop(
     timing: dict[str, Any] = {"deadline_misses": 0, "stopped_early": False, "stop_ramp_cycles": 0}
     try:
         meas = backend.reset()
+        controller.warm_up()  # after the backend's start-up, before the first cycle (Controller.warm_up)
         first_cycle_unix_s = time.time()
         t_next = time.perf_counter() + period
         k = 0

@@ -632,17 +632,28 @@ class SafetyFilter:
         warmed once per call, as before: it is solved at construction and again at each
         :meth:`walker_qp.controller.Controller.reset`, which does not reset it.
         """
+        for b, times in ((self.backend, 2), (self.secondary, 1)):
+            self._dummy_solves(b, times)
+
+    def warm_primary(self) -> None:
+        """One more dummy solve with the primary, on its update path (the run's loop calls it right
+        before the first cycle, after the backend's start-up has left the caches cold: see
+        :meth:`walker_qp.controller.Controller.warm_up`).  Only on a workspace the warm-up left:
+        after a real solve it would replace that solve's warm start."""
+        self._dummy_solves(self.backend, 1)
+
+    def _dummy_solves(self, backend: Backend | None, times: int) -> None:
+        """Solve the dummy problem ``times`` times (zero reference, no tunnel: the origin, no row active)."""
+        if backend is None:
+            return
         t = np.zeros((4, 3))
         t[:, 0] = 1.0
-        for b, times in ((self.backend, 2), (self.secondary, 1)):
-            if b is None:
-                continue
-            try:
-                with silenced_c_stdout():
-                    for _ in range(times):
-                        b.solve(self.builder.build(np.zeros(3), np.zeros(3), t, None))
-            except Exception:
-                pass
+        try:
+            with silenced_c_stdout():
+                for _ in range(times):
+                    backend.solve(self.builder.build(np.zeros(3), np.zeros(3), t, None))
+        except Exception:
+            pass
 
     def fallback(self, candidate: Array, u_prev: Array) -> Array:
         """Rate-limited move from ``u_prev`` towards ``candidate`` (deceleration bound)."""
