@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
@@ -271,7 +271,7 @@ class KalmanBank(_AxisStates):
         self._steady = tuple(self.steady_gain.ravel().tolist())
         self._xp_flat = self._xp.reshape(-1)  # a view (re-made by a SharedPrediction)
         # writes the state's floats into :attr:`state` as they are (a C-contiguous block of rows)
-        self._pack = struct.Struct(f"{3 * axes}d").pack_into
+        self._pack: Callable[..., None] = struct.Struct(f"{3 * axes}d").pack_into
         #: the prediction made ahead for this cycle by a :class:`SharedPrediction` (None: make it here)
         self._ahead: SharedPrediction | None = None
         self._ahead_row = 0  # this bank's first row in it

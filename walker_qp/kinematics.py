@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -203,9 +204,9 @@ def _fill(out: Array, rows: tuple[float, ...]) -> Array:
 
 #: Write 12 floats into a C-contiguous float64 buffer as they are (a numpy slice assignment from a
 #: tuple converts element by element: ~3x the time; issue #13).
-PACK12 = struct.Struct("12d").pack_into
+PACK12: Callable[..., None] = struct.Struct("12d").pack_into  # (numpy's stubs: no ndarray buffer before 3.12)
 #: The same for 3 floats.
-PACK3 = struct.Struct("3d").pack_into
+PACK3: Callable[..., None] = struct.Struct("3d").pack_into
 
 
 class CasterFrame:

@@ -468,7 +468,7 @@ class QPBuilder:
         # tunnel law, soft, divided by its gain c (eq 7.26-7.27): R u_xy - sigma = rhs / c
         cx, cy = tunnel_gain(m0, b0, bx, kx, dt), tunnel_gain(m0, b0, by, ky, dt)
         self.tunnel_c[0], self.tunnel_c[1] = cx, cy
-        self.tunnel_c_floats = (cx, cy)
+        self.tunnel_c_floats = (float(cx), float(cy))
         if self.rho_n is None:
             P[3, 3] = P[4, 4] = self.rho * wx * tunnel.ramp
         else:  # deprecated newton weight: 1/2 rho_N |s|^2 = 1/2 rho_N c^2 |sigma|^2, exactly
