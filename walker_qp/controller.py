@@ -232,6 +232,7 @@ class Controller:
         self._max_force_n = cfg.sensor.max_force_n
         self._stale_after_s = cfg.control.stale_after_s
         self._jump_step_m = 5.0 * cfg.limits.wheel_speed_max_mps * self.dt_s  # per cycle since the last valid reading
+        self._w_max = cfg.limits.wheel_speed_max_mps
         self._jump_slack_m = 5.0 * cfg.sensor.encoder_accuracy_m
         self._k_int, self._b_int = cfg.interaction.stiffness_n_m, cfg.interaction.damping_ns_m
         self._lever_m = cfg.geometry.asoc_distance_l_m
@@ -540,7 +541,7 @@ class Controller:
             self.log.warning("fallback", "QP rejected (%s); fallback command used", res.reason)
         u = res.command
         u_list = u.tolist()
-        wheels_cmd = clamp_wheels(odo.frame.inverse(*u_list), self.cfg.limits.wheel_speed_max_mps)
+        wheels_cmd = clamp_wheels(odo.frame.inverse(*u_list), self._w_max)
         self.u_prev = u
         self.stats.cycles += 1
         bits = sum(FAULT_BITS.get(f, 0) for f in faults) if faults else 0
@@ -570,7 +571,7 @@ class Controller:
             "anchor": self.fall.anchor_m.tolist() if tunnel is not None else None,
             "u_ref": u_ref.tolist(),
             "u_cmd": u_list,
-            "wheel_cmd_mps": list(wheels_cmd),
+            "wheel_cmd_mps": wheels_cmd,  # clamp_wheels' own list (the command holds an array copy)
             "qp_source": res.source,
             "qp_reason": res.reason,
             "qp_secondary_reason": res.secondary_reason,  # the second solver's rejection (replay honours it)

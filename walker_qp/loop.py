@@ -40,12 +40,22 @@ def stop_ramp_cycles(cfg: WalkerConfig) -> int:
     return math.ceil(min(ramp_s, MAX_STOP_RAMP_S) / cfg.dt_s) + 2
 
 
+_F64 = np.dtype(np.float64)
+
+
+def _floats(v: Any) -> list[Any]:
+    """``np.asarray(v, dtype=float).tolist()`` (a float64 array's ``tolist`` without the conversion call)."""
+    if type(v) is np.ndarray and v.dtype is _F64:
+        return v.tolist()
+    return np.asarray(v, dtype=float).tolist()
+
+
 def raw_measurement(meas: Measurement) -> dict[str, Any]:
     """What the controller was given this cycle, as logged for :mod:`walker_qp.replay`."""
     return {
         "t_s": float(meas.t_s),
-        "wheel_positions_m": np.asarray(meas.wheel_positions_m, dtype=float).tolist(),
-        "wrench_base": np.asarray(meas.wrench_base, dtype=float).tolist(),
+        "wheel_positions_m": _floats(meas.wheel_positions_m),
+        "wrench_base": _floats(meas.wrench_base),
         "age_s": float(meas.age_s),
         "faults": list(meas.faults),
     }
