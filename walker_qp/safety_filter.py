@@ -624,9 +624,9 @@ class SafetyFilter:
 
         The primary solves it twice: the first solve sets its workspace up, the second takes the
         update path every real cycle takes, whose first call on a new workspace costs several times
-        a warm one (measured on DAQP, 200 Hz default run, load 2: the first real cycle's solve
-        ~80-140 us of CPU with one dummy solve, ~10-40 us with two; a solve CPU time of 878 us on
-        an early cycle was once rejected on the 500 us deadline).  The dummy's optimum is the
+        a warm one (measured on DAQP, in memory at the default 200 Hz, load 2-4: the first real
+        update ~49 us and solve ~27-41 us of CPU against ~15 and ~10 us at the second; see
+        docs/outputs.md, "The first cycle's solve").  The dummy's optimum is the
         origin with no constraint active, so the second solve leaves the workspace's warm start as
         the first did (``benchmarks/records_bitwise.py``: the same numbers).  The secondary is
         warmed once per call, as before: it is solved at construction and again at each
