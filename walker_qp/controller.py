@@ -29,7 +29,7 @@ from walker_qp.estimation import (
     torso_noise,
 )
 from walker_qp.fall_prevention import FallPrevention, SpeedObserver, TunnelState
-from walker_qp.kinematics import Kinematics
+from walker_qp.kinematics import PACK3, Kinematics
 from walker_qp.log import RateLimitedLog
 from walker_qp.safety_filter import FilterResult, SafetyFilter, TunnelInputs, make_backend
 from walker_qp.stop import StopStep
@@ -220,12 +220,19 @@ class Controller:
             banks.insert(0, self.encoders.bank)
         self._predict = SharedPrediction(banks).predict if banks else None
         self._z = np.zeros(3)  # the torso filter's reading, reused every cycle
+        # the estimates' views handed on each cycle: a bank's state array is never replaced (filterpy's
+        # reference estimator makes a new one at each reset: its views are made each cycle)
+        es, ts = self.estimator.state, self.torso.state
+        self._views = (
+            (es[:2, 0], es[:2, 1], es[:2, 2], ts[:2, 0], ts[:2, 1], ts[:2, 2]) if kalman == "schedule" else None
+        )
         # views handed to the trigger each cycle (a trigger reads its inputs within the cycle, keeps no view)
         self._z_xy = self._z[:2]
         self._pose_xy = self.odometry.pose[:2]
         self._max_force_n = cfg.sensor.max_force_n
         self._stale_after_s = cfg.control.stale_after_s
         self._jump_step_m = 5.0 * cfg.limits.wheel_speed_max_mps * self.dt_s  # per cycle since the last valid reading
+        self._w_max = cfg.limits.wheel_speed_max_mps
         self._jump_slack_m = 5.0 * cfg.sensor.encoder_accuracy_m
         self._k_int, self._b_int = cfg.interaction.stiffness_n_m, cfg.interaction.damping_ns_m
         self._lever_m = cfg.geometry.asoc_distance_l_m
@@ -259,6 +266,21 @@ class Controller:
         self._stale_estimates = False  # a fault stop skipped the estimators' updates
         self.stats = ControllerStats()
         self.record: dict[str, Any] = {}
+
+    def warm_up(self) -> bool:
+        """Right before a loop's first cycle: the primary solver's update path once more (issue #13).
+
+        A backend's start-up (the CAN nodes' boot: SDO writes, NMT, threads) runs between the
+        controller's construction, whose warm-up set the solver up, and the first cycle, and leaves
+        the caches cold: the first real solve then cost ~85-220 us of CPU on the default run
+        (load 4) against ~20-60 us later.  Only a controller that has not stepped since its
+        :meth:`reset` is warmed (its solver holds the warm-up's dummy solution, which one more
+        dummy solve leaves as it is: the same numbers, ``tests/test_hot_path.py``); returns whether it was.
+        """
+        if self.stats.cycles or self.record:
+            return False
+        self.filter.warm_primary()
+        return True
 
     # -- validation -------------------------------------------------------------
     def _validate(self, meas: Measurement) -> tuple[list[float], list[float] | None, list[str]]:
@@ -430,9 +452,10 @@ class Controller:
             self._stale_estimates = False
             self.estimator.reset(pose)
             self.trigger.reset()
-        est = self.estimator.update(pose)
-        est_t = est.T.tolist()  # rows p, v, a; columns x, y, psi
-        heading, yaw_rate = est_t[0][2], est_t[1][2]
+        x, y, psi = pose.tolist()
+        e = self.estimator.correct((x, y, psi))  # p, v, a of x, then of y, then of psi
+        est_t = [e[0::3], e[1::3], e[2::3]]  # rows p, v, a; columns x, y, psi
+        heading, yaw_rate = e[6], e[7]
         c, s = math.cos(heading), math.sin(heading)
         fx, fy = wrench[0], wrench[1]
         force_world = (c * fx - s * fy, s * fx + c * fy)
@@ -440,25 +463,29 @@ class Controller:
         vel_cmd_world = (c * up0 - s * up1, s * up0 + c * up1)
 
         # torso estimate (section 7.4: the SGC watches the torso), then trigger and state machine
-        x, y, psi = pose.tolist()
         z = self._z
-        z[:] = torso_reading(x, y, psi, force_world, vel_cmd_world, self._k_int, self._b_int)
+        zt = torso_reading(x, y, psi, force_world, vel_cmd_world, self._k_int, self._b_int)
+        PACK3(z, 0, *zt)
         if restart:
             self.torso.reset(z)
-        torso = self.torso.update(z)
-        tor_t = torso.T.tolist()
+        tf = self.torso.correct(zt)
+        tor_t = [tf[0::3], tf[1::3], tf[2::3]]
         marks[3] = time.perf_counter()
-        pos = est[:2, 0]
+        views = self._views
+        if views is None:
+            est, torso = self.estimator.state, self.torso.state
+            views = (est[:2, 0], est[:2, 1], est[:2, 2], torso[:2, 0], torso[:2, 1], torso[:2, 2])
+        pos = views[0]
         if self._zone:  # eq 7.1: the walker's own displacement
-            inputs = TriggerInputs(meas.t_s, self.dt_s, pos, est[:2, 1], est[:2, 2], heading, yaw_rate)
+            inputs = TriggerInputs(meas.t_s, self.dt_s, pos, views[1], views[2], heading, yaw_rate)
         else:
             # the raw reading too (NaN while the force is invalid: a zeroed force is no evidence of a fall)
             inputs = TriggerInputs(
                 meas.t_s,
                 self.dt_s,
-                torso[:2, 0],
-                torso[:2, 1],
-                torso[:2, 2],
+                views[3],
+                views[4],
+                views[5],
                 tor_t[0][2],
                 tor_t[1][2],
                 (up0, up1, up2 * self._lever_m),
@@ -514,7 +541,7 @@ class Controller:
             self.log.warning("fallback", "QP rejected (%s); fallback command used", res.reason)
         u = res.command
         u_list = u.tolist()
-        wheels_cmd = clamp_wheels(odo.frame.inverse(*u_list), self.cfg.limits.wheel_speed_max_mps)
+        wheels_cmd = clamp_wheels(odo.frame.inverse(*u_list), self._w_max)
         self.u_prev = u
         self.stats.cycles += 1
         bits = sum(FAULT_BITS.get(f, 0) for f in faults) if faults else 0
@@ -544,7 +571,7 @@ class Controller:
             "anchor": self.fall.anchor_m.tolist() if tunnel is not None else None,
             "u_ref": u_ref.tolist(),
             "u_cmd": u_list,
-            "wheel_cmd_mps": list(wheels_cmd),
+            "wheel_cmd_mps": wheels_cmd,  # clamp_wheels' own list (the command holds an array copy)
             "qp_source": res.source,
             "qp_reason": res.reason,
             "qp_secondary_reason": res.secondary_reason,  # the second solver's rejection (replay honours it)
