@@ -192,7 +192,7 @@ def feature_tag() -> str:
 
     from walker_qp import learned
 
-    parts = [json.dumps([FEATURES, learned.LONG_WINDOW_S, learned.Z_FLOOR_MPS]).encode()]
+    parts = [json.dumps([FEATURES, learned.LONG_WINDOW_S, learned.Z_FLOOR_MPS, learned.MID_WINDOW_S]).encode()]
     for _, member in sorted(vars(GridFeatures).items()):
         fn = member.fget if isinstance(member, property) else member
         code = getattr(fn, "__code__", None)
@@ -247,10 +247,12 @@ def mirror(x: np.ndarray) -> np.ndarray:
 
 
 def training_set(
-    recs: list[dict[str, Any]], reps: list[Replay], label_s: float, neg_every: int
+    recs: list[dict[str, Any]], reps: list[Replay], label_s: float, neg_every: int, forward_weight: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows, labels and weights: every fall sample, every ``neg_every``-th walking sample (weight
-    ``neg_every``), each also mirrored; the falls weighted to a tenth of the walking's total weight."""
+    ``neg_every``), each also mirrored; a forward fall's samples weigh ``forward_weight`` times a
+    sample of another direction's (the weakest class, issue 11), the falls together a tenth of the
+    walking's total weight."""
     xs, ys, ws = [], [], []
     for r, rep in zip(recs, reps, strict=True):
         y = labels(r, rep, label_s)
@@ -258,7 +260,10 @@ def training_set(
         neg = np.flatnonzero(y == 0)[::neg_every]
         xs += [rep.x[pos], rep.x[neg]]
         ys += [np.ones(pos.size), np.zeros(neg.size)]
-        ws += [np.ones(pos.size), np.full(neg.size, float(neg_every))]
+        ws += [
+            np.full(pos.size, forward_weight if r["direction"] == "forward" else 1.0),
+            np.full(neg.size, float(neg_every)),
+        ]
     x, y, w = np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
     x, y, w = np.concatenate([x, mirror(x)]), np.concatenate([y, y]), np.concatenate([w, w])
     pos = y == 1
@@ -503,6 +508,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--label-s", type=float, default=0.3, help="a fall sample: onset to onset + this [s]")
     p.add_argument("--neg-every", type=int, default=10, help="keep every n-th walking sample (weight n)")
+    p.add_argument(
+        "--forward-weight",
+        type=float,
+        default=1.0,
+        help="weight of a forward fall's samples against another direction's",
+    )
     p.add_argument("--model", choices=("gbt", "logistic"), default="gbt")
     p.add_argument("--trees", type=int, default=200, help="boosting iterations (one tree each)")
     p.add_argument("--depth", type=int, default=4, help="largest tree depth")
@@ -548,7 +559,11 @@ def main(argv: list[str] | None = None) -> int:
     for s in args.seeds:
         rest = [g for g in groups if g[0] != s]
         x, y, w = training_set(
-            [r for g in rest for r in recs[g]], [r for g in rest for r in reps[g]], args.label_s, args.neg_every
+            [r for g in rest for r in recs[g]],
+            [r for g in rest for r in reps[g]],
+            args.label_s,
+            args.neg_every,
+            args.forward_weight,
         )
         ens = TreeEnsemble(_with_decision(fit_model(x, y, w, args.model, params), 0.0, 1))
         for g in groups:
@@ -571,7 +586,7 @@ def main(argv: list[str] | None = None) -> int:
         except RuntimeError:
             continue
         tradeoff.append({"budget_per_hour": budget, "threshold": round(b_th, 4), "persist": b_k, **b_fig})
-    x, y, w = training_set(all_recs, all_reps, args.label_s, args.neg_every)
+    x, y, w = training_set(all_recs, all_reps, args.label_s, args.neg_every, args.forward_weight)
     model = fit_model(x, y, w, args.model, params)
     final = TreeEnsemble(_with_decision(model, th, persist))
     in_sample = figures(all_recs, all_reps, [final.scores(r.x) for r in all_reps], th, persist)
@@ -591,6 +606,7 @@ def main(argv: list[str] | None = None) -> int:
             "label": f"fall: onset to onset + {args.label_s} s (before the patient fell); walking: before the onset "
             "and every no-fall session; judged grid samples only; mirrored left-right",
             "neg_every": args.neg_every,
+            "forward_weight": args.forward_weight,
             "params": {k: v for k, v in params.items() if (k == "C") == (args.model == "logistic")},
             "decision": f"threshold and persist chosen on leave-one-seed-out scores (every rate of a seed held out "
             f"together) for <= {args.budget_per_hour} false triggers per hour of tuning walking (all rates pooled), "

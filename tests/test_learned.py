@@ -284,6 +284,43 @@ def test_the_same_decision_at_100_and_1000_hz_on_synthetic_gait():
     assert all(o[3] is not None for o in outcomes if o[0] == 0), outcomes  # every backward stumble fires
 
 
+def _feature_rows(rate: float, stop_at_s: float | None) -> tuple[np.ndarray, np.ndarray]:
+    feats = GridFeatures(CFG)
+    t, xs = [], []
+    for inp in synthetic_gait(rate, 10.0, stop_at_s=stop_at_s):
+        if feats.update(inp):
+            t.append(feats.t_s)
+            xs.append(feats.x.copy())
+    return np.array(t), np.array(xs)
+
+
+def test_the_sway_features_see_the_stride_stop_that_its_prediction_does_not():
+    """Issue 11 (forward falls): a fall stops the gait and its sway coasts out, the stride's prediction
+    (the lateral velocity one stride earlier) does not.  On periodic 5 cm sway the sway features stay
+    at the noise-free gait's 0 (below 3 mm/s, 0.011 for the log spread ratio); when the gait stops at
+    8 s (speed and sway dying out with 0.6 s) the RMS of ``v_lat`` minus its stride prediction and the
+    sway's deficit reach 0.088 / 0.113 m/s within 0.5 s (measured), at 100 and at 1000 Hz alike (point
+    samples: within 1 mm/s).  The forward margin is the XCoM in the walker's frame, ``d + (v - u) /
+    omega0`` with the XCoM trigger's pendulum length."""
+    sway = [FEATURES.index(f) for f in ("e_lat_h", "e_lat_m", "sway_def_h", "sway_def_m")]
+    peaks = {}
+    for rate in (100.0, 1000.0):
+        t, x = _feature_rows(rate, None)
+        walk = t > 4.0
+        assert np.abs(x[walk][:, sway]).max() < 0.003
+        assert np.abs(x[walk, FEATURES.index("sway_ratio")]).max() < 0.02
+        t, x = _feature_rows(rate, 8.0)
+        after = (t > 8.0) & (t < 8.5)
+        peaks[rate] = x[after][:, sway].max(axis=0)
+        assert peaks[rate][1] > 0.05 and peaks[rate][2] > 0.05, (rate, peaks[rate])
+        assert x[after, FEATURES.index("sway_ratio")].min() < -0.3
+        omega0 = math.sqrt(9.81 / CFG.xcom_pendulum_length_m)
+        d, v, u = (x[:, FEATURES.index(f)] for f in ("d_fwd", "v_fwd", "u_fwd"))
+        np.testing.assert_allclose(x[:, FEATURES.index("vrel_fwd")], v - u, atol=1e-12)
+        np.testing.assert_allclose(x[:, FEATURES.index("xi_fwd")], d + (v - u) / omega0, atol=1e-12)
+    np.testing.assert_allclose(peaks[100.0], peaks[1000.0], atol=1e-3)
+
+
 #: Tuning fall trials of seed 101 (indices into its 100 falls; in the model's training set) that the
 #: model fitted at 100 Hz on the grid means detected at 100 Hz and missed at 1000 Hz, closed loop
 #: (9 of the first 40 falls did so: indices 0, 7, 16, 17, 20, 25, 30, 32, 34).  The packaged model

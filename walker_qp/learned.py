@@ -21,7 +21,17 @@ model fitted at 100 Hz).  The features:
 * the walker's commanded twist (forward, lateral, ``l'`` x yaw rate) [m/s] and the change of its
   forward and yaw parts over ``H`` [m/s];
 * the stride period [s], whether the comb is judging (period known, warmed up), the comb
-  residual's magnitude and its recent RMS per axis [m/s] (how well the gait predicts itself).
+  residual's magnitude and its recent RMS per axis [m/s] (how well the gait predicts itself);
+* the sway against the stride's prediction, over the last ``H`` and the last
+  :data:`MID_WINDOW_S` (about a step): the RMS of the lateral velocity minus the lateral
+  velocity one stride earlier [m/s], the sway's deficit (the mean of ``|v_lat|`` one stride
+  earlier minus ``|v_lat|`` now) [m/s], and the log of the ratio of the lateral velocity's
+  spread now to its spread one stride earlier [-].  A fall stops the gait: its sway coasts
+  out, which the stride's prediction does not;
+* forward: the torso's velocity relative to the walker's commanded one [m/s], the
+  extrapolated centre of mass (Hof 2005) in the walker's frame, ``d + (v - u) / omega0`` with
+  the XCoM trigger's ``omega0 = sqrt(g / L)`` [m], and the change of ``d`` over
+  :data:`MID_WINDOW_S` [m].
 
 :class:`GridFeatures` computes them; it is the one implementation, used by the run-time
 trigger and by the training script (``sim/train_detector.py`` replays recorded trigger
@@ -53,6 +63,7 @@ from numpy.typing import NDArray
 
 from walker_qp.config import TriggerConfig
 from walker_qp.stride_comb import StrideCombTrigger
+from walker_qp.xcom import G_MPS2
 
 if TYPE_CHECKING:
     from walker_qp.triggers import TriggerInputs
@@ -89,6 +100,14 @@ FEATURES: tuple[str, ...] = (
     "dvl_lat",
     "du_fwd",
     "du_yaw",
+    "e_lat_h",
+    "e_lat_m",
+    "sway_def_h",
+    "sway_def_m",
+    "sway_ratio",
+    "xi_fwd",
+    "vrel_fwd",
+    "ddm_fwd",
 )
 #: Features whose sign flips when the scene is mirrored left-right (the training's augmentation).
 LATERAL_ODD: tuple[str, ...] = (
@@ -107,6 +126,10 @@ LATERAL_ODD: tuple[str, ...] = (
 LONG_WINDOW_S = 0.5
 #: RMS floor of the z ratios [m/s]: about the filtered velocity's noise at 100 Hz (0.013 m/s).
 Z_FLOOR_MPS = 0.01
+#: The window of the sway features and of ``ddm_fwd`` [s]: half the shortest stride searched
+#: (``comb_stride_min_s`` = 0.6 s), i.e. about one step: the sway of the last step against the
+#: same step one stride earlier.
+MID_WINDOW_S = 0.3
 
 
 class _TimeOnly:
@@ -151,6 +174,10 @@ class GridFeatures:
         self.comb = StrideCombTrigger(quiet, gain=False)
         self.lag_h = self.comb.lag_h
         self.lag_long = max(1, round(LONG_WINDOW_S / self.comb.grid_s))
+        self.lag_mid = max(self.lag_h, round(MID_WINDOW_S / self.comb.grid_s))
+        self._back = np.arange(self.lag_mid)  # samples back from the newest, over the mid window
+        # omega0 = sqrt(g / L) of the extrapolated centre of mass (Hof 2005), the XCoM trigger's own L
+        self.omega0 = math.sqrt(G_MPS2 / cfg.xcom_pendulum_length_m)
         # what the inner comb is handed for a cycle that is not its interval's point sample: the time only
         self._skip = cast("TriggerInputs", _TimeOnly())
         self.reset()
@@ -163,7 +190,7 @@ class GridFeatures:
         self._bin = -1
         self._taken = -1  # the grid interval whose point sample the comb has (-1: none)
         self._point = (math.nan, math.nan, math.nan, math.nan, math.nan)  # d_fwd, d_lat, u_fwd, u_lat, u_yaw
-        self._d_hist = np.zeros((self.lag_h + 1, 4))  # d, u_fwd, u_yaw of the last lag_h + 1 samples (a ring)
+        self._d_hist = np.zeros((self.lag_mid + 1, 4))  # d, u_fwd, u_yaw of the last lag_mid + 1 samples (a ring)
 
     @property
     def warm(self) -> bool:
@@ -218,7 +245,8 @@ class GridFeatures:
         k = comb.count - 1  # this sample's index
         ring = self._d_hist
         ring[k % ring.shape[0]] = (d_fwd, d_lat, u0, u2)
-        old = ring[(k + 1) % ring.shape[0]] if k >= self.lag_h else ring[0]
+        old = ring[(k - self.lag_h) % ring.shape[0]] if k >= self.lag_h else ring[0]
+        old_mid = ring[(k - self.lag_mid) % ring.shape[0]] if k >= self.lag_mid else ring[0]
         m = min(comb.count, comb.n_hist)
         h = comb.hist
         v_now = h[m - 1]
@@ -240,6 +268,27 @@ class GridFeatures:
         x[18], x[19] = rms[0], rms[1]
         x[20], x[21] = v_now[0] - v_long[0], v_now[1] - v_long[1]
         x[22], x[23] = u0 - old[2], u2 - old[3]
+        # the sway against the stride's prediction (the lateral velocity one stride earlier), over
+        # the last H and the last mid window: a fall stops the gait, its sway coasts out
+        # (fall_stop_time_s), the stride's prediction does not
+        p = max(1, round(comb.period_s / comb.grid_s))
+        ia = np.maximum(m - 1 - self._back, 0)
+        ib = np.maximum(ia - p, 0)
+        lat_now, lat_then = h[ia, 1], h[ib, 1]
+        e = lat_now - lat_then
+        e2 = e * e
+        nh = self.lag_h
+        x[24] = math.sqrt(float(e2[:nh].mean()))
+        x[25] = math.sqrt(float(e2.mean()))
+        deficit = np.abs(lat_then) - np.abs(lat_now)
+        x[26] = float(deficit[:nh].mean())
+        x[27] = float(deficit.mean())
+        x[28] = math.log((float(lat_now.std()) + Z_FLOOR_MPS) / (float(lat_then.std()) + Z_FLOOR_MPS))
+        # forward: the torso's lead on the walker, its extrapolated centre of mass (Hof 2005) in the
+        # walker's frame, d + (v_torso - v_walker) / omega0, and the lead's change over the mid window
+        x[30] = v_now[0] - u0
+        x[29] = d_fwd + x[30] / self.omega0
+        x[31] = d_fwd - old_mid[0]
 
 
 class TreeEnsemble:
