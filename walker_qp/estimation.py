@@ -331,7 +331,7 @@ class KalmanBank(_AxisStates):
             g = self._steady
         i = 3 * o
         axes = self.axes
-        if axes == 3:
+        if axes == 3 or axes == 4:  # the pose and torso banks (3), the encoder bank (4): unrolled
             y0, y1, y2 = z[0] - hx[o], z[1] - hx[o + 1], z[2] - hx[o + 2]  # innovation (eq 6.8)
             new = [
                 xp[i] + (y0 * g[0] + 0.0),
@@ -344,22 +344,9 @@ class KalmanBank(_AxisStates):
                 xp[i + 7] + (y2 * g[7] + 0.0),
                 xp[i + 8] + (y2 * g[8] + 0.0),
             ]
-        elif axes == 4:
-            y0, y1, y2, y3 = z[0] - hx[o], z[1] - hx[o + 1], z[2] - hx[o + 2], z[3] - hx[o + 3]
-            new = [
-                xp[i] + (y0 * g[0] + 0.0),
-                xp[i + 1] + (y0 * g[1] + 0.0),
-                xp[i + 2] + (y0 * g[2] + 0.0),
-                xp[i + 3] + (y1 * g[3] + 0.0),
-                xp[i + 4] + (y1 * g[4] + 0.0),
-                xp[i + 5] + (y1 * g[5] + 0.0),
-                xp[i + 6] + (y2 * g[6] + 0.0),
-                xp[i + 7] + (y2 * g[7] + 0.0),
-                xp[i + 8] + (y2 * g[8] + 0.0),
-                xp[i + 9] + (y3 * g[9] + 0.0),
-                xp[i + 10] + (y3 * g[10] + 0.0),
-                xp[i + 11] + (y3 * g[11] + 0.0),
-            ]
+            if axes == 4:
+                y3 = z[3] - hx[o + 3]
+                new += (xp[i + 9] + (y3 * g[9] + 0.0), xp[i + 10] + (y3 * g[10] + 0.0), xp[i + 11] + (y3 * g[11] + 0.0))
         else:
             new = []
             for a in range(axes):
