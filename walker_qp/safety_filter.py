@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 import operator
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -388,9 +388,8 @@ class QPBuilder:
         assert self.problem.hard_rows is not None
         self.problem.hard_rows[WHEEL_ROWS] = True
         self.tunnel_active = False
-        #: this cycle's tunnel-law gains c_x, c_y [N s/m] (slack in newtons = c * sigma)
-        self.tunnel_c = np.zeros(2)
-        self.tunnel_c_floats = (0.0, 0.0)  # the same two numbers as floats
+        # this cycle's tunnel-law gains c_x, c_y [N s/m] as floats (:attr:`tunnel_c`)
+        self._c = (0.0, 0.0)
         self._sigma_w_off = self.rho * q.weight_xy if self.rho_n is None else 1.0
         # constant parts of the layout, written once: the wheel box bounds and the
         # free tunnel/polygon rows (rows 4.. hold zeros and infinite bounds while off)
@@ -453,8 +452,7 @@ class QPBuilder:
                 l[TUNNEL_ROWS] = -INF
                 u[TUNNEL_ROWS.start :] = INF
                 P[3, 3] = P[4, 4] = self._sigma_w_off
-                self.tunnel_c[:] = 0.0
-                self.tunnel_c_floats = (0.0, 0.0)
+                self._c = (0.0, 0.0)
         if not active:
             return pr
         assert tunnel is not None
@@ -467,8 +465,7 @@ class QPBuilder:
         ax_, ay_ = float(tunnel.anchor_m[0]), float(tunnel.anchor_m[1])
         # tunnel law, soft, divided by its gain c (eq 7.26-7.27): R u_xy - sigma = rhs / c
         cx, cy = tunnel_gain(m0, b0, bx, kx, dt), tunnel_gain(m0, b0, by, ky, dt)
-        self.tunnel_c[0], self.tunnel_c[1] = cx, cy
-        self.tunnel_c_floats = (float(cx), float(cy))
+        self._c = (float(cx), float(cy))
         if self.rho_n is None:
             P[3, 3] = P[4, 4] = self.rho * wx * tunnel.ramp
         else:  # deprecated newton weight: 1/2 rho_N |s|^2 = 1/2 rho_N c^2 |sigma|^2, exactly
@@ -508,9 +505,15 @@ class QPBuilder:
                     self._u_poly[k] = INF
         return pr
 
-    def slack_n(self, sigma: Array) -> Array:
+    @property
+    def tunnel_c(self) -> Array:
+        """This cycle's tunnel-law gains ``c_x, c_y`` [N s/m] (slack in newtons = c * sigma; 0 while off)."""
+        return np.array(self._c)
+
+    def slack_n(self, sigma: Sequence[float] | Array) -> Array:
         """The tunnel slack in newtons, ``s = c sigma`` (the unscaled law's residual)."""
-        return np.multiply(self.tunnel_c, sigma[:2])
+        c0, c1 = self._c
+        return np.array([c0 * float(sigma[0]), c1 * float(sigma[1])])
 
 
 #: ``qp.secondary`` / ``qp.solver`` names -> solver registry names (and the options from config).
@@ -738,10 +741,9 @@ class SafetyFilter:
             res.slack_n = np.zeros(2)
         else:
             assert sol is not None
-            xs = self._x  # sol.x as floats (_judge): the same numbers as np.array(sol.x[:3]), b.slack_n(sol.x[3:5])
+            xs = self._x  # sol.x as floats (_judge): the same numbers as np.array(sol.x[:3])
             u_cmd = np.array(xs[:3])
-            c0, c1 = b.tunnel_c_floats
-            res.slack_n = np.array([c0 * xs[3], c1 * xs[4]])
+            res.slack_n = b.slack_n(xs[3:5])
         res.command, res.scale = b.hard.enforce(u_cmd)  # = enforce_hard_limits(u_cmd, t, w_max, problem)
         return res
 
