@@ -10,6 +10,7 @@ a cycle leaves behind is its cycle record (replaced next cycle) and the command.
 from __future__ import annotations
 
 import cProfile
+import math
 import pstats
 import tracemalloc
 from collections.abc import Callable
@@ -354,3 +355,120 @@ def test_loop_warm_up_before_the_first_cycle_changes_no_number() -> None:
         meas = be.step(cmd)
     plain.reset()
     assert plain.warm_up()  # fresh again
+
+
+# -- issue #13 round 8: the learned trigger's grid sample, against the numpy forms it replaces ----
+
+
+def _numpy_walk(ens: object, x: np.ndarray) -> float:
+    """The one-row walk :meth:`TreeEnsemble.score` made before :class:`walker_qp.learned.SplitWalk`."""
+    from walker_qp.learned import TreeEnsemble
+
+    assert isinstance(ens, TreeEnsemble)
+    n = ens.feature.shape[1]
+    off = (ens.rows * n)[:, None]
+    feat, thr, leaf = ens.feature.ravel(), ens.threshold.ravel(), ens.leaf.ravel()
+    left, right = (ens.left + off).ravel(), (ens.right + off).ravel()
+    xe = np.empty(x.size + 1)
+    xe[:-1] = x.astype(np.float32) if ens.float32 else x
+    xe[-1] = 0.0
+    node = (ens.rows * n).astype(np.int64)
+    for _ in range(ens.depth):
+        f = feat[node]
+        nxt = np.where(xe[f] <= thr[node], left[node], right[node])
+        node = np.where(f < 0, node, nxt)
+    return ens.base + ens.rate * float(leaf[node].sum())
+
+
+def test_split_walk_is_the_tree_walk_bit_for_bit() -> None:
+    """:class:`walker_qp.learned.SplitWalk` (every split compared at once, then the steps down a child
+    table) against the per-level numpy walk it replaces and the training script's batched walk, on the
+    packaged model (incomplete trees among them) with rows sitting exactly on its thresholds, a walk
+    shorter than the trees (``depth``), and both comparisons (float32 and float64)."""
+    import copy
+
+    from walker_qp.learned import FEATURES, TreeEnsemble, load_model
+
+    model = load_model()
+    rng = np.random.default_rng(21)
+    ens0 = TreeEnsemble(model)
+    thresholds = [ens0.threshold[ens0.feature == f] for f in range(len(FEATURES))]
+    xs = np.array([[rng.choice(t) if t.size else 0.0 for t in thresholds] for _ in range(400)])
+    xs[200:] += rng.normal(0.0, 1e-3, xs[200:].shape) * (rng.random(xs[200:].shape) < 0.5)
+    short = copy.deepcopy(model)
+    for t in short["trees"]:
+        t["depth"] = 2
+    assert any((ens0.feature[i] >= 0).sum() < 15 for i in range(ens0.feature.shape[0]))  # incomplete trees
+    for m in (model, {**model, "compare": "float32"}, {**model, "compare": "float64"}, short):
+        ens = TreeEnsemble(m)
+        got = np.array([ens.score(x) for x in xs])
+        want = np.array([_numpy_walk(ens, x) for x in xs])
+        assert got.tobytes() == want.tobytes()
+        assert got.tobytes() == ens.scores(xs).tobytes()
+        assert np.ptp(got) > 1.0  # the rows reach different leaves
+
+
+def test_mean_of_and_std_of_are_numpys_bit_for_bit() -> None:
+    """``learned.mean_of`` / ``std_of`` (numpy's own reductions without the wrappers) against
+    ``ndarray.mean`` / ``ndarray.std`` on every length the sway windows use and more."""
+    from walker_qp.learned import mean_of, std_of
+
+    rng = np.random.default_rng(22)
+    for n in range(1, 140):
+        for scale in (1e-3, 1.0, 1e3):
+            a = rng.normal(0.3, scale, n)
+            a[rng.random(n) < 0.1] = 0.0
+            assert mean_of(a) == float(a.mean()) and std_of(a, np.empty(n)) == float(a.std()), n
+
+
+def test_sway_features_are_the_numpy_expressions_bit_for_bit() -> None:
+    """``GridFeatures._sway`` (preallocated windows, plain runs or clipped indices) against the numpy
+    expressions it replaces, on short histories (the first row repeats) and full ones, every lag."""
+    from walker_qp.config import TriggerConfig
+    from walker_qp.learned import Z_FLOOR_MPS, GridFeatures
+
+    gf = GridFeatures(TriggerConfig(kind="learned"))
+    h = gf.comb.hist
+    rng = np.random.default_rng(23)
+    h[...] = rng.normal(0.0, 0.2, h.shape)
+    h[5:9, 1] = 0.0
+    nh = gf.lag_h
+    for m in [1, 2, gf.lag_mid - 1, gf.lag_mid, gf.lag_mid + 1, 60, 100, 200, h.shape[0]]:
+        for p in (1, 30, 60, 110, 150):
+            ia = np.maximum(m - 1 - np.arange(gf.lag_mid), 0)
+            ib = np.maximum(ia - p, 0)
+            lat_now, lat_then = h[ia, 1], h[ib, 1]
+            e2 = (lat_now - lat_then) ** 2
+            deficit = np.abs(lat_then) - np.abs(lat_now)
+            want = (
+                math.sqrt(float(e2[:nh].mean())),
+                math.sqrt(float(e2.mean())),
+                float(deficit[:nh].mean()),
+                float(deficit.mean()),
+                math.log((float(lat_now.std()) + Z_FLOOR_MPS) / (float(lat_then.std()) + Z_FLOOR_MPS)),
+            )
+            assert gf._sway(m, p) == want, (m, p)
+
+
+def test_learned_trigger_step_allocates_nothing_that_lives_on() -> None:
+    """The default (learned) trigger over many grid samples, feature rows, scores and period searches."""
+    from walker_qp.config import TriggerConfig
+    from walker_qp.learned import LearnedTrigger
+    from walker_qp.triggers import TriggerInputs
+
+    dt = 0.001
+    trig = LearnedTrigger(TriggerConfig(kind="learned"), dt)
+    t = np.arange(8000) * dt
+    xy = np.stack([0.5 * t, 0.03 * np.sin(2.0 * np.pi * t / 1.1)], axis=1)
+    xy += np.random.default_rng(4).normal(0.0, 1e-3, xy.shape)
+    walker = np.stack([0.5 * t, np.zeros_like(t)], axis=1)
+
+    def cycle(k: int) -> None:
+        trig.update(
+            TriggerInputs(float(t[k]), dt, xy[k], xy[k], xy[k], 0.0, 0.0, (0.5, 0.0, 0.0), xy[k], 0.0, walker[k])
+        )
+
+    growth, peak = traced(cycle, 4000, 4000)
+    assert trig.features.warm and math.isfinite(trig.score)  # feature rows scored
+    assert growth <= SLACK, f"LearnedTrigger.update keeps {growth} bytes over 4000 cycles"
+    assert peak < 8192, f"LearnedTrigger.update peaks at {peak} bytes"

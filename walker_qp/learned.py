@@ -145,6 +145,13 @@ class _TimeOnly:
         self.heading_rad = 0.0
 
 
+def _xy(v: Array) -> tuple[float, float]:
+    """The first two entries of ``v`` as floats (``np.asarray(v, dtype=float).reshape(-1)[:2]``; a
+    1-D array, the control loop's views, through ``tolist``: issue #13)."""
+    a = v.tolist() if isinstance(v, np.ndarray) and v.ndim == 1 else np.asarray(v, dtype=float).reshape(-1).tolist()
+    return float(a[0]), float(a[1])
+
+
 #: Thresholds handed to the inner stride comb: out of reach, it only computes (never fires).
 _OUT_OF_REACH_MPS = 10.0
 
@@ -176,6 +183,10 @@ class GridFeatures:
         self.lag_long = max(1, round(LONG_WINDOW_S / self.comb.grid_s))
         self.lag_mid = max(self.lag_h, round(MID_WINDOW_S / self.comb.grid_s))
         self._back = np.arange(self.lag_mid)  # samples back from the newest, over the mid window
+        # the sway windows (GridFeatures._sway), preallocated: newest first, and scratch of their length
+        self._now, self._then, self._e, self._work = (np.zeros(self.lag_mid) for _ in range(4))
+        self._ia = np.zeros(self.lag_mid, dtype=np.int64)
+        self._ib = np.zeros(self.lag_mid, dtype=np.int64)
         # omega0 = sqrt(g / L) of the extrapolated centre of mass (Hof 2005), the XCoM trigger's own L
         self.omega0 = math.sqrt(G_MPS2 / cfg.xcom_pendulum_length_m)
         # what the inner comb is handed for a cycle that is not its interval's point sample: the time only
@@ -190,7 +201,8 @@ class GridFeatures:
         self._bin = -1
         self._taken = -1  # the grid interval whose point sample the comb has (-1: none)
         self._point = (math.nan, math.nan, math.nan, math.nan, math.nan)  # d_fwd, d_lat, u_fwd, u_lat, u_yaw
-        self._d_hist = np.zeros((self.lag_mid + 1, 4))  # d, u_fwd, u_yaw of the last lag_mid + 1 samples (a ring)
+        # d, u_fwd, u_yaw of the last lag_mid + 1 samples (a ring of float tuples)
+        self._d_hist: list[tuple[float, float, float, float]] = [(0.0, 0.0, 0.0, 0.0)] * (self.lag_mid + 1)
 
     @property
     def warm(self) -> bool:
@@ -210,10 +222,10 @@ class GridFeatures:
         b = math.floor(float(inp.t_s) / comb.grid_s + 1e-9)
         reading = inp.torso_reading_m if inp.torso_reading_m is not None else inp.position_m
         heading = inp.walker_heading_rad if inp.walker_heading_rad is not None else inp.heading_rad
-        rx, ry = (float(v) for v in np.asarray(reading, dtype=float).reshape(-1)[:2])
+        rx, ry = _xy(reading)
         walker = inp.walker_position_m
-        wx, wy = (0.0, 0.0) if walker is None else (float(v) for v in np.asarray(walker, dtype=float).reshape(-1)[:2])
-        u = [float(v) for v in inp.walker_velocity_mps]
+        wx, wy = (0.0, 0.0) if walker is None else _xy(walker)
+        u = list(map(float, inp.walker_velocity_mps))
         vals = (rx, ry, wx, wy, float(heading), *u)
         # the comb's own rule: an invalid reading (or heading, odometry, twist) is no evidence
         take = b != self._taken and all(map(math.isfinite, vals))
@@ -237,58 +249,208 @@ class GridFeatures:
         return new
 
     def _row(self, t_s: float) -> None:
+        """The feature row of the grid sample the comb has just completed, into :attr:`x`.
+
+        Elementwise work in Python floats, the sums over the sway windows numpy's reductions
+        (:func:`mean_of`, :func:`std_of`: the very calls ``a.mean()`` and ``a.std()`` make) on
+        preallocated windows (issue #13): the same numbers as the numpy expressions.
+        """
         comb = self.comb
         self.t_s = t_s
-        x = self.x
         # the point sample of the interval the comb has just completed (it had a valid reading)
         d_fwd, d_lat, u0, u1, u2 = self._point
         k = comb.count - 1  # this sample's index
         ring = self._d_hist
-        ring[k % ring.shape[0]] = (d_fwd, d_lat, u0, u2)
-        old = ring[(k - self.lag_h) % ring.shape[0]] if k >= self.lag_h else ring[0]
-        old_mid = ring[(k - self.lag_mid) % ring.shape[0]] if k >= self.lag_mid else ring[0]
+        size = len(ring)
+        ring[k % size] = (d_fwd, d_lat, u0, u2)
+        old = ring[(k - self.lag_h) % size] if k >= self.lag_h else ring[0]
+        old_mid = ring[(k - self.lag_mid) % size] if k >= self.lag_mid else ring[0]
         m = min(comb.count, comb.n_hist)
         h = comb.hist
-        v_now = h[m - 1]
-        v_back = h[m - 1 - self.lag_h] if m > self.lag_h else h[0]
-        v_long = h[m - 1 - self.lag_long] if m > self.lag_long else h[0]
-        w = comb.var_weight
-        rms = np.sqrt(comb.res_var / w) if w > 0.0 else np.zeros(2)
-        r = comb.residual
-        x[0], x[1] = r[0], r[1]
-        x[2], x[3] = r[0] / (rms[0] + Z_FLOOR_MPS), r[1] / (rms[1] + Z_FLOOR_MPS)
-        x[4], x[5] = v_now[0] - v_back[0], v_now[1] - v_back[1]
-        x[6], x[7] = v_now[0], v_now[1]
-        x[8], x[9] = d_fwd, d_lat
-        x[10], x[11] = d_fwd - old[0], d_lat - old[1]
-        x[12], x[13], x[14] = u0, u1, u2
-        x[15] = comb.period_s
-        x[16] = 1.0 if comb.judging else 0.0
-        x[17] = math.hypot(r[0], r[1])
-        x[18], x[19] = rms[0], rms[1]
-        x[20], x[21] = v_now[0] - v_long[0], v_now[1] - v_long[1]
-        x[22], x[23] = u0 - old[2], u2 - old[3]
-        # the sway against the stride's prediction (the lateral velocity one stride earlier), over
-        # the last H and the last mid window: a fall stops the gait, its sway coasts out
-        # (fall_stop_time_s), the stride's prediction does not
-        p = max(1, round(comb.period_s / comb.grid_s))
-        ia = np.maximum(m - 1 - self._back, 0)
-        ib = np.maximum(ia - p, 0)
-        lat_now, lat_then = h[ia, 1], h[ib, 1]
-        e = lat_now - lat_then
-        e2 = e * e
+        n0, n1 = h[m - 1].tolist()
+        b0, b1 = (h[m - 1 - self.lag_h] if m > self.lag_h else h[0]).tolist()
+        l0, l1 = (h[m - 1 - self.lag_long] if m > self.lag_long else h[0]).tolist()
+        rms0, rms1 = comb.residual_rms
+        r0, r1 = comb.residual.tolist()
+        z_lat = r1 / (rms1 + Z_FLOOR_MPS)
+        e_h, e_m, def_h, def_m, ratio = self._sway(m, max(1, round(comb.period_s / comb.grid_s)))
+        vrel = n0 - u0
+        self.x[:] = (
+            r0,
+            r1,
+            r0 / (rms0 + Z_FLOOR_MPS),
+            z_lat,
+            n0 - b0,
+            n1 - b1,
+            n0,
+            n1,
+            d_fwd,
+            d_lat,
+            d_fwd - old[0],
+            d_lat - old[1],
+            u0,
+            u1,
+            u2,
+            comb.period_s,
+            1.0 if comb.judging else 0.0,
+            math.hypot(r0, r1),
+            rms0,
+            rms1,
+            n0 - l0,
+            n1 - l1,
+            u0 - old[2],
+            u2 - old[3],
+            e_h,
+            e_m,
+            def_h,
+            def_m,
+            ratio,
+            # forward: the torso's lead on the walker, its extrapolated centre of mass (Hof 2005) in the
+            # walker's frame, d + (v_torso - v_walker) / omega0, and the lead's change over the mid window
+            d_fwd + vrel / self.omega0,
+            vrel,
+            d_fwd - old_mid[0],
+        )
+
+    def _sway(self, m: int, p: int) -> tuple[float, float, float, float, float]:
+        """The sway against the stride's prediction (the lateral velocity ``p`` grid samples, one
+        stride, earlier) over the last ``H`` and the last mid window, with ``m`` rows of history:
+        ``(e_lat_h, e_lat_m, sway_def_h, sway_def_m, sway_ratio)``.  A fall stops the gait, its sway
+        coasts out (fall_stop_time_s), the stride's prediction does not.
+
+        Row ``i`` of the windows is ``i`` samples back from the newest (row 0 at the start of the
+        history when it is shorter), as the index arrays ``max(m - 1 - i, 0)`` and ``max(. - p, 0)``
+        of the numpy form picked them.
+        """
+        lat = self.comb.hist[:, 1]
+        now, then, e, work = self._now, self._then, self._e, self._work
+        top, n = m - 1, now.shape[0]
+        if top - (n - 1) - p >= 0:  # both windows inside the history: plain runs, newest first
+            now[...] = lat[top - n + 1 : top + 1][::-1]
+            then[...] = lat[top - p - n + 1 : top - p + 1][::-1]
+        else:  # a short history: the first row repeats (the index arrays clipped at 0)
+            ia, ib = self._ia, self._ib
+            np.subtract(top, self._back, out=ia)
+            np.maximum(ia, 0, out=ia)
+            np.subtract(ia, p, out=ib)
+            np.maximum(ib, 0, out=ib)
+            lat.take(ia, out=now)
+            lat.take(ib, out=then)
         nh = self.lag_h
-        x[24] = math.sqrt(float(e2[:nh].mean()))
-        x[25] = math.sqrt(float(e2.mean()))
-        deficit = np.abs(lat_then) - np.abs(lat_now)
-        x[26] = float(deficit[:nh].mean())
-        x[27] = float(deficit.mean())
-        x[28] = math.log((float(lat_now.std()) + Z_FLOOR_MPS) / (float(lat_then.std()) + Z_FLOOR_MPS))
-        # forward: the torso's lead on the walker, its extrapolated centre of mass (Hof 2005) in the
-        # walker's frame, d + (v_torso - v_walker) / omega0, and the lead's change over the mid window
-        x[30] = v_now[0] - u0
-        x[29] = d_fwd + x[30] / self.omega0
-        x[31] = d_fwd - old_mid[0]
+        np.subtract(now, then, out=e)
+        np.multiply(e, e, out=e)
+        e_h, e_m = math.sqrt(mean_of(e[:nh])), math.sqrt(mean_of(e))
+        np.abs(then, out=e)
+        np.abs(now, out=work)
+        np.subtract(e, work, out=e)  # the deficit |v_lat then| - |v_lat now|
+        def_h, def_m = mean_of(e[:nh]), mean_of(e)
+        ratio = math.log((std_of(now, work) + Z_FLOOR_MPS) / (std_of(then, work) + Z_FLOOR_MPS))
+        return e_h, e_m, def_h, def_m, ratio
+
+
+def mean_of(a: Array) -> float:
+    """``float(a.mean())`` of a 1-D float array: numpy's own sum (``add.reduce``, pairwise) over the
+    count, the two operations ``ndarray.mean`` makes, without its wrapper (issue #13)."""
+    return float(np.add.reduce(a)) / a.shape[0]
+
+
+def std_of(a: Array, work: Array) -> float:
+    """``float(a.std())`` of a 1-D float array, through a buffer ``work`` of its length: the operations
+    ``ndarray.std`` makes (numpy's ``_var``: the mean, the squared deviations, their sum over the
+    count, the square root), without its wrapper and allocation (issue #13)."""
+    n = a.shape[0]
+    np.subtract(a, float(np.add.reduce(a)) / n, out=work)
+    np.multiply(work, work, out=work)
+    return math.sqrt(float(np.add.reduce(work)) / n)
+
+
+class SplitWalk:
+    """The one-row walk of a tree ensemble, allocation-free (issue #13): every split's comparison
+    at once, then ``depth`` steps down all trees through a child table.
+
+    The walk of :meth:`TreeEnsemble.scores` on one row (a node goes left when
+    ``x[feature] <= threshold``; a leaf stays where it is; after ``depth`` steps the node's value
+    counts), with the same comparisons: each split's is made once, for all splits, into
+    :attr:`go_left`, and the step reads it.  The nodes are renumbered so that the splits come
+    first (one contiguous comparison) and every state is twice a node id: the next state is
+    ``kids[s + go_left[s]]``, two lookups and one addition per step for all trees.  The values
+    reached are summed by numpy's ``add.reduce`` in tree order, the sum ``leaf[rows, node].sum()``
+    makes, so the score is the same float (``tests/test_learned.py``).
+
+    Parameters
+    ----------
+    feature, threshold, left, right, value
+        (trees, nodes) arrays of :class:`TreeEnsemble` (feature -1: a leaf or padding).
+    depth
+        Steps of the walk (:attr:`TreeEnsemble.depth`).
+    n_features
+        Length of a feature row.
+    """
+
+    def __init__(
+        self,
+        feature: NDArray[np.int64],
+        threshold: Array,
+        left: NDArray[np.int64],
+        right: NDArray[np.int64],
+        value: Array,
+        depth: int,
+        n_features: int,
+    ) -> None:
+        trees, n = feature.shape
+        flat = feature.ravel()
+        split = flat >= 0
+        order = np.concatenate([np.flatnonzero(split), np.flatnonzero(~split)])  # new id -> old flat id
+        new_id = np.empty(order.size, dtype=np.int64)
+        new_id[order] = np.arange(order.size)
+        off = (np.arange(trees) * n)[:, None]
+        left_new = new_id[(left + off).ravel()[order]]
+        right_new = new_id[(right + off).ravel()[order]]
+        self.splits = ns = int(split.sum())
+        me = np.arange(order.size)
+        # state s = 2 x node id; kids[s] is where the node goes right, kids[s + 1] left (a leaf: itself)
+        self.kids = np.empty(2 * order.size, dtype=np.int64)
+        self.kids[0::2] = 2 * np.where(me < ns, right_new, me)
+        self.kids[1::2] = 2 * np.where(me < ns, left_new, me)
+        self.root = 2 * new_id[np.arange(trees) * n]
+        self.depth = depth
+        self.split_feature = flat[order[:ns]].copy()
+        self.split_threshold = threshold.ravel()[order[:ns]].copy()
+        self.value = np.zeros(2 * order.size)  # at even slots (the states)
+        self.value[0::2] = value.ravel()[order]
+        #: each split's comparison, at the even slots (the states); the odd slots and the leaves' stay 0
+        self.go_left = np.zeros(2 * order.size, dtype=np.int64)
+        self._go_left_splits = self.go_left[0 : 2 * ns : 2]
+        self._x = np.zeros(n_features)
+        self._x32 = np.zeros(n_features, dtype=np.float32)
+        self._xv = np.zeros(ns)
+        self._state = np.zeros(trees, dtype=np.int64)
+        self._next = np.zeros(trees, dtype=np.int64)
+        self._step = np.zeros(trees, dtype=np.int64)
+        self._leaves = np.zeros(trees)
+
+    def leaf_sum(self, x: Array, float32: bool) -> float:
+        """Sum of the values the row ``x`` reaches in :attr:`depth` steps, over all trees.
+
+        ``float32``: the row rounded to float32 first (scikit-learn's classic trees), then compared
+        in float64, as :meth:`TreeEnsemble.scores` does.
+        """
+        xs = self._x
+        if float32:
+            self._x32[...] = x  # the rounding of ``x.astype(np.float32)``
+            xs[...] = self._x32
+        else:
+            xs[...] = x
+        xs.take(self.split_feature, out=self._xv, mode="clip")  # indices in range by construction
+        np.less_equal(self._xv, self.split_threshold, out=self._go_left_splits)
+        s, nxt, step, go, kids = self._state, self._next, self._step, self.go_left, self.kids
+        s[...] = self.root
+        for _ in range(self.depth):
+            go.take(s, out=step, mode="clip")
+            np.add(s, step, out=nxt)
+            kids.take(nxt, out=s, mode="clip")
+        self.value.take(s, out=self._leaves, mode="clip")
+        return float(np.add.reduce(self._leaves))  # = leaf[rows, node].sum(): numpy's sum, tree order
 
 
 class TreeEnsemble:
@@ -323,14 +485,9 @@ class TreeEnsemble:
                 self.right[i, :k] = t["right"]
                 self.leaf[i, :k] = t["value"]
             self.rows = np.arange(len(trees))
-            # flat copies for the one-row walk of the control loop: node ids as offsets into the raveled arrays
-            off = (self.rows * n)[:, None]
-            self._root = (self.rows * n).astype(np.int64)
-            self._feat = self.feature.ravel().copy()
-            self._thr = self.threshold.ravel().copy()
-            self._left = (self.left + off).ravel()
-            self._right = (self.right + off).ravel()
-            self._leaf = self.leaf.ravel().copy()
+            self._walk = SplitWalk(
+                self.feature, self.threshold, self.left, self.right, self.leaf, self.depth, len(FEATURES)
+            )
             self.base = float(model["base"])
             self.rate = float(model["learning_rate"])
             self.float32 = model.get("compare", "float32") == "float32"
@@ -341,20 +498,16 @@ class TreeEnsemble:
             self.intercept = float(model["intercept"])
 
     def score(self, x: Array) -> float:
-        """Log-odds of a fall for one feature row (NaN if the row is not finite)."""
-        if not np.all(np.isfinite(x)):
+        """Log-odds of a fall for one feature row (NaN if the row is not finite).
+
+        The same walk as :meth:`scores` (same comparisons, same leaves, the leaves' values summed
+        by numpy in tree order): :class:`SplitWalk`, the control loop's form (issue #13).
+        """
+        if not all(map(math.isfinite, x.tolist())):  # = np.all(np.isfinite(x)), a fraction of its cost
             return math.nan
         if self.kind == "logistic":
             return self.intercept + float(self.coef @ ((x - self.mean) / self.scale))
-        xe = np.empty(x.size + 1)  # a leaf's feature -1 reads the padding
-        xe[:-1] = x.astype(np.float32) if self.float32 else x
-        xe[-1] = 0.0
-        node = self._root
-        for _ in range(self.depth):
-            f = self._feat[node]
-            nxt = np.where(xe[f] <= self._thr[node], self._left[node], self._right[node])
-            node = np.where(f < 0, node, nxt)
-        return self.base + self.rate * float(self._leaf[node].sum())
+        return self.base + self.rate * self._walk.leaf_sum(x, self.float32)
 
     def scores(self, xs: Array) -> Array:
         """Log-odds of many rows at once (rows = samples); the training script's check of the export."""

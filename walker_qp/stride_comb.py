@@ -284,6 +284,17 @@ class StrideCombTrigger:
         return np.array(self._res_var)
 
     @property
+    def residual_rms(self) -> tuple[float, float]:
+        """The residual's RMS per axis [m/s], ``sqrt(res_var / var_weight)`` (the EMA bias-corrected),
+        as floats; ``(0, 0)`` before the first update.  ``np.sqrt(res_var / var_weight)`` elementwise:
+        the same IEEE division and square root per axis."""
+        w = self.var_weight
+        if not w > 0.0:
+            return 0.0, 0.0
+        v0, v1 = self._res_var
+        return math.sqrt(v0 / w), math.sqrt(v1 / w)
+
+    @property
     def value(self) -> float:
         """Largest ``|r| / threshold`` at the newest grid sample (> 1: over a threshold)."""
         return self.score
