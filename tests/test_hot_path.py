@@ -472,3 +472,17 @@ def test_learned_trigger_step_allocates_nothing_that_lives_on() -> None:
     assert trig.features.warm and math.isfinite(trig.score)  # feature rows scored
     assert growth <= SLACK, f"LearnedTrigger.update keeps {growth} bytes over 4000 cycles"
     assert peak < 8192, f"LearnedTrigger.update peaks at {peak} bytes"
+
+
+def test_np_dot_is_matmul_on_the_small_filters_products_bit_for_bit() -> None:
+    """The state-variable filters and the stride comb's grid filter take ``x Ad'`` with ``np.dot`` (issue
+    #13: half the call cost of ``np.matmul``); both are BLAS ``dgemm`` calls, and on these (2, 2) and
+    (4, 2) products with a transposed operand they give the same bits."""
+    rng = np.random.default_rng(24)
+    ad = rng.normal(size=(2, 2))
+    for rows in (1, 2, 4):
+        x, out = np.zeros((rows, 2)), np.zeros((rows, 2))
+        for _ in range(3000):
+            x[...] = rng.normal(size=(rows, 2)) * rng.choice([1e-4, 1.0, 1e4])
+            assert np.dot(x, ad.T, out=out).tobytes() == np.matmul(x, ad.T).tobytes()
+            assert np.dot(ad, x[:2].T).tobytes() == np.matmul(ad, x[:2].T).tobytes()

@@ -81,7 +81,7 @@ class SpeedObserver:
         x0, x1 = float(position_m[0]), float(position_m[1])
         if not (math.isfinite(x0) and math.isfinite(x1)):
             return self.speed_mps
-        (_, v0), (_, v1) = self.svf.update((x0, x1)).tolist()
+        _, v0, _, v1 = self.svf.update_floats((x0, x1))
         self.speed_mps = math.hypot(v0, v1)
         return self.speed_mps
 
@@ -167,7 +167,7 @@ class FallPrevention:
         if self._force_filter is None or self._force_filter_dt != dt_s:
             self._force_filter = StateVariableFilter(self.cfg.speed_filter_bandwidth_rad_s, dt_s, 2)
             self._force_filter_dt = dt_s
-        (fx, rx), (fy, ry) = self._force_filter.update((f0, f1)).tolist()
+        fx, rx, fy, ry = self._force_filter.update_floats((f0, f1))
         n = math.hypot(fx, fy)
         if n < self.interaction.stiffness_n_m * self.cfg.rest_speed_mps * self.cfg.hold_time_s:
             self.force_rate_n_s = 0.0

@@ -304,14 +304,15 @@ class StrideCombTrigger:
 
         Elementwise work in Python floats (issue #13): each is the one IEEE operation numpy's
         elementwise call made, in the same order; the products and sums over arrays (the filter's
-        matmul, the gain's einsum, the period search's dot products) stay numpy's.
+        product, the gain's einsum, the period search's dot products) stay numpy's.
         """
         if self.u_prev is None:
             self.state[:, 0], self.state[:, 1] = (z0, z1), 0.0
             self.u_prev = (z0, z1)
-        # state <- (Ad state')' + u_prev b0' + z b1' (first-order hold): the matmul into a buffer, the
-        # rest in floats, the same operations in the same order as with numpy's outer products
-        (px, py), (vx, vy) = np.matmul(self.ad, self.state.T, out=self._ad_state).tolist()
+        # state <- (Ad state')' + u_prev b0' + z b1' (first-order hold): the product into a buffer (np.dot:
+        # the same BLAS dgemm as np.matmul, at half its call cost), the rest in floats, the same operations
+        # in the same order as with numpy's outer products
+        (px, py), (vx, vy) = np.dot(self.ad, self.state.T, out=self._ad_state).tolist()
         u0, u1 = self.u_prev
         b00, b01, b10, b11 = self._b
         vx, vy = (vx + u0 * b01) + z0 * b11, (vy + u1 * b01) + z1 * b11

@@ -38,7 +38,8 @@ crossings, and the persistence is in seconds: decisions agree across 100-1000 Hz
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import struct
+from collections.abc import Callable, Sequence
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
@@ -125,8 +126,10 @@ class StateVariableFilter:
         self._adt = self.ad.T  # a view, as the product was always written (``x @ Ad.T``)
         self._b = (*self.b0.tolist(), *self.b1.tolist())
         self.x = np.zeros((channels, 2))
-        self._x_flat = self.x.reshape(-1)  # a view: slice assignment into it allocates nothing
         self._xa = np.zeros((channels, 2))  # x Ad', preallocated
+        self._xa_flat = self._xa.reshape(-1)  # a view
+        # writes the state's floats into :attr:`x` as they are (a C-contiguous block)
+        self._pack: Callable[..., None] = struct.Struct(f"{2 * channels}d").pack_into
         self._u_prev = [0.0] * channels
         self.started = False
 
@@ -141,24 +144,40 @@ class StateVariableFilter:
     def update(self, u: Array | Sequence[float]) -> Array:
         """``x <- x Ad' + u_prev b0' + u b1'`` per channel (the first-order hold of :func:`foh`).
 
-        The product ``x Ad'`` is numpy's (the same matmul, into a preallocated array), the rest Python
-        floats: the same products and sums, in the same order, as
-        ``x @ Ad.T + np.outer(u_prev, b0) + np.outer(u, b1)`` (issue #13: several times cheaper
-        on 2-4 channels).  In place: the returned :attr:`x` is the same array every call.
+        In place: the returned :attr:`x` is the same array every call (:meth:`update_floats`).
         """
-        uu = [float(v) for v in (u.tolist() if isinstance(u, np.ndarray) else u)]
+        self.update_floats(u.tolist() if isinstance(u, np.ndarray) else u)
+        return self.x
+
+    def update_floats(self, u: Sequence[float]) -> list[float]:
+        """:meth:`update`; returns the new state as floats, flat (``y, y'`` of channel 0, then 1, ...).
+
+        The product ``x Ad'`` is numpy's (a BLAS product into a preallocated array: ``np.dot``, the
+        same ``dgemm`` as the ``@`` it replaces at half its call cost), the rest Python floats: the
+        same products and sums, in the same order, as ``x @ Ad.T + np.outer(u_prev, b0) +
+        np.outer(u, b1)`` (issue #13: several times cheaper on 2-4 channels;
+        ``tests/test_hot_path.py`` holds the two to the same bits).
+        """
+        uu = list(map(float, u))
         if not self.started:
             self.x[:, 0], self.x[:, 1], self.started = uu, 0.0, True
             self._u_prev = uu
-        xa = self._xa
-        np.matmul(self.x, self._adt, out=xa)
+        np.dot(self.x, self._adt, out=self._xa)
+        xa = self._xa_flat.tolist()
         b00, b01, b10, b11 = self._b
-        out: list[float] = []
-        for (p, v), a, c in zip(xa.tolist(), self._u_prev, uu, strict=True):
-            out += ((p + a * b00) + c * b10, (v + a * b01) + c * b11)
-        self._x_flat[:] = out
+        prev = self._u_prev
+        if len(uu) == 2:  # the speed observer's and the force filter's two channels: unrolled
+            (a0, a1), (c0, c1) = prev, uu
+            p0, v0, p1, v1 = xa
+            out = [(p0 + a0 * b00) + c0 * b10, (v0 + a0 * b01) + c0 * b11, (p1 + a1 * b00) + c1 * b10]
+            out.append((v1 + a1 * b01) + c1 * b11)
+        else:
+            out = []
+            for i, (a, c) in enumerate(zip(prev, uu, strict=True)):
+                out += ((xa[2 * i] + a * b00) + c * b10, (xa[2 * i + 1] + a * b01) + c * b11)
+        self._pack(self.x, 0, *out)
         self._u_prev = uu
-        return self.x
+        return out
 
 
 class HighPass2:
