@@ -220,6 +220,10 @@ class GridFeatures:
         comb = self.comb
         before = comb.count
         b = math.floor(float(inp.t_s) / comb.grid_s + 1e-9)
+        if b == self._taken and b == comb.bin:
+            # the interval's point sample is taken and the comb is in this interval already: what it would
+            # be handed (the time only, an invalid reading) changes nothing in it, nor here (issue #13)
+            return False
         reading = inp.torso_reading_m if inp.torso_reading_m is not None else inp.position_m
         heading = inp.walker_heading_rad if inp.walker_heading_rad is not None else inp.heading_rad
         rx, ry = _xy(reading)
