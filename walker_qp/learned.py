@@ -370,16 +370,18 @@ def std_of(a: Array, work: Array) -> float:
 
 class SplitWalk:
     """The one-row walk of a tree ensemble, allocation-free (issue #13): every split's comparison
-    at once, then ``depth`` steps down all trees through a child table.
+    at once, every node's next node from it, then ``depth`` lookups for all trees.
 
     The walk of :meth:`TreeEnsemble.scores` on one row (a node goes left when
     ``x[feature] <= threshold``; a leaf stays where it is; after ``depth`` steps the node's value
-    counts), with the same comparisons: each split's is made once, for all splits, into
-    :attr:`go_left`, and the step reads it.  The nodes are renumbered so that the splits come
-    first (one contiguous comparison) and every state is twice a node id: the next state is
-    ``kids[s + go_left[s]]``, two lookups and one addition per step for all trees.  The values
-    reached are summed by numpy's ``add.reduce`` in tree order, the sum ``leaf[rows, node].sum()``
-    makes, so the score is the same float (``tests/test_learned.py``).
+    counts), with the same comparisons: each split's is made once, for all splits, and gives
+    its next node (:attr:`next_node`: the left child where the comparison holds, the right one
+    elsewhere; a leaf's next node is itself), so each step of all trees is one lookup.  The nodes
+    are renumbered so that the splits come first (one contiguous comparison and choice).  The
+    values reached are summed by numpy's ``add.reduce`` in tree order, the sum
+    ``leaf[rows, node].sum()`` makes, so the score is the same float (``tests/test_hot_path.py``).
+    A dozen numpy calls a row: at one grid sample in ten control cycles they run with cold
+    caches, where each call costs several times its warm cost.
 
     Parameters
     ----------
@@ -408,29 +410,22 @@ class SplitWalk:
         new_id = np.empty(order.size, dtype=np.int64)
         new_id[order] = np.arange(order.size)
         off = (np.arange(trees) * n)[:, None]
-        left_new = new_id[(left + off).ravel()[order]]
-        right_new = new_id[(right + off).ravel()[order]]
         self.splits = ns = int(split.sum())
-        me = np.arange(order.size)
-        # state s = 2 x node id; kids[s] is where the node goes right, kids[s + 1] left (a leaf: itself)
-        self.kids = np.empty(2 * order.size, dtype=np.int64)
-        self.kids[0::2] = 2 * np.where(me < ns, right_new, me)
-        self.kids[1::2] = 2 * np.where(me < ns, left_new, me)
-        self.root = 2 * new_id[np.arange(trees) * n]
+        self.left = new_id[(left + off).ravel()[order[:ns]]]  # the splits' children, new ids
+        self.right = new_id[(right + off).ravel()[order[:ns]]]
+        self.root = new_id[np.arange(trees) * n]
         self.depth = depth
         self.split_feature = flat[order[:ns]].copy()
         self.split_threshold = threshold.ravel()[order[:ns]].copy()
-        self.value = np.zeros(2 * order.size)  # at even slots (the states)
-        self.value[0::2] = value.ravel()[order]
-        #: each split's comparison, at the even slots (the states); the odd slots and the leaves' stay 0
-        self.go_left = np.zeros(2 * order.size, dtype=np.int64)
-        self._go_left_splits = self.go_left[0 : 2 * ns : 2]
+        self.value = value.ravel()[order].copy()
+        #: every node's next node for this row (the splits' set by :meth:`leaf_sum`; a leaf: itself)
+        self.next_node = np.arange(order.size, dtype=np.int64)
+        self._next_split = self.next_node[:ns]
         self._x = np.zeros(n_features)
         self._x32 = np.zeros(n_features, dtype=np.float32)
         self._xv = np.zeros(ns)
-        self._state = np.zeros(trees, dtype=np.int64)
-        self._next = np.zeros(trees, dtype=np.int64)
-        self._step = np.zeros(trees, dtype=np.int64)
+        self._go_left = np.zeros(ns, dtype=bool)
+        self._nodes = (np.zeros(trees, dtype=np.int64), np.zeros(trees, dtype=np.int64))
         self._leaves = np.zeros(trees)
 
     def leaf_sum(self, x: Array, float32: bool) -> float:
@@ -439,21 +434,24 @@ class SplitWalk:
         ``float32``: the row rounded to float32 first (scikit-learn's classic trees), then compared
         in float64, as :meth:`TreeEnsemble.scores` does.
         """
-        xs = self._x
+        xs = x
         if float32:
             self._x32[...] = x  # the rounding of ``x.astype(np.float32)``
+            xs = self._x
             xs[...] = self._x32
-        else:
-            xs[...] = x
         xs.take(self.split_feature, out=self._xv, mode="clip")  # indices in range by construction
-        np.less_equal(self._xv, self.split_threshold, out=self._go_left_splits)
-        s, nxt, step, go, kids = self._state, self._next, self._step, self.go_left, self.kids
-        s[...] = self.root
+        go = self._go_left
+        np.less_equal(self._xv, self.split_threshold, out=go)
+        nxt = self._next_split
+        np.copyto(nxt, self.right)
+        np.copyto(nxt, self.left, where=go)
+        node, other = self._nodes
+        node[...] = self.root
+        table = self.next_node
         for _ in range(self.depth):
-            go.take(s, out=step, mode="clip")
-            np.add(s, step, out=nxt)
-            kids.take(nxt, out=s, mode="clip")
-        self.value.take(s, out=self._leaves, mode="clip")
+            table.take(node, out=other, mode="clip")
+            node, other = other, node
+        self.value.take(node, out=self._leaves, mode="clip")
         return float(np.add.reduce(self._leaves))  # = leaf[rows, node].sum(): numpy's sum, tree order
 
 
