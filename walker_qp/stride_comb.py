@@ -248,7 +248,8 @@ class StrideCombTrigger:
         self._state_flat = self.state.reshape(-1)  # a view: slice assignment into it allocates nothing
         self.u_prev: tuple[float, float] | None = None  # the last grid sample (the hold's first input)
         self.hist = np.zeros((self.n_hist, 2))
-        self.ah = np.zeros((self.n_hist, 2))  # (forward, lateral) velocity change over H, per row of hist
+        # (forward, lateral) velocity change over H, per row of hist (kept with the gain only: its data)
+        self.ah = np.zeros((self.n_hist, 2))
         self.gain = np.ones(2)  # (forward, lateral) share of the stride's prediction kept (prediction_gain)
         self.lateral = np.zeros(self.n_hist)
         self.count = 0  # grid samples seen
@@ -322,14 +323,16 @@ class StrideCombTrigger:
         row = (c * vx + s * vy, -s * vx + c * vy)
         hist, grid = self.hist, self.grid_s
         count = self.count
+        gain = self.use_gain  # the velocity changes over H are the gain's regression data only
         if count < self.n_hist:
             k = count
         else:
             hist[:-1] = hist[1:]
-            self.ah[:-1] = self.ah[1:]
+            if gain:
+                self.ah[:-1] = self.ah[1:]
             k = self.n_hist - 1
         hist[k] = row
-        if k >= self.lag_h:
+        if gain and k >= self.lag_h:
             fb, lb = hist[k - self.lag_h].tolist()
             self.ah[k] = (row[0] - fb, row[1] - lb)
         count += 1
