@@ -248,7 +248,8 @@ class StrideCombTrigger:
         self._state_flat = self.state.reshape(-1)  # a view: slice assignment into it allocates nothing
         self.u_prev: tuple[float, float] | None = None  # the last grid sample (the hold's first input)
         self.hist = np.zeros((self.n_hist, 2))
-        self.ah = np.zeros((self.n_hist, 2))  # (forward, lateral) velocity change over H, per row of hist
+        # (forward, lateral) velocity change over H, per row of hist (kept with the gain only: its data)
+        self.ah = np.zeros((self.n_hist, 2))
         self.gain = np.ones(2)  # (forward, lateral) share of the stride's prediction kept (prediction_gain)
         self.lateral = np.zeros(self.n_hist)
         self.count = 0  # grid samples seen
@@ -284,6 +285,17 @@ class StrideCombTrigger:
         return np.array(self._res_var)
 
     @property
+    def residual_rms(self) -> tuple[float, float]:
+        """The residual's RMS per axis [m/s], ``sqrt(res_var / var_weight)`` (the EMA bias-corrected),
+        as floats; ``(0, 0)`` before the first update.  ``np.sqrt(res_var / var_weight)`` elementwise:
+        the same IEEE division and square root per axis."""
+        w = self.var_weight
+        if not w > 0.0:
+            return 0.0, 0.0
+        v0, v1 = self._res_var
+        return math.sqrt(v0 / w), math.sqrt(v1 / w)
+
+    @property
     def value(self) -> float:
         """Largest ``|r| / threshold`` at the newest grid sample (> 1: over a threshold)."""
         return self.score
@@ -293,14 +305,15 @@ class StrideCombTrigger:
 
         Elementwise work in Python floats (issue #13): each is the one IEEE operation numpy's
         elementwise call made, in the same order; the products and sums over arrays (the filter's
-        matmul, the gain's einsum, the period search's dot products) stay numpy's.
+        product, the gain's einsum, the period search's dot products) stay numpy's.
         """
         if self.u_prev is None:
             self.state[:, 0], self.state[:, 1] = (z0, z1), 0.0
             self.u_prev = (z0, z1)
-        # state <- (Ad state')' + u_prev b0' + z b1' (first-order hold): the matmul into a buffer, the
-        # rest in floats, the same operations in the same order as with numpy's outer products
-        (px, py), (vx, vy) = np.matmul(self.ad, self.state.T, out=self._ad_state).tolist()
+        # state <- (Ad state')' + u_prev b0' + z b1' (first-order hold): the product into a buffer (np.dot:
+        # the same BLAS dgemm as np.matmul, at half its call cost), the rest in floats, the same operations
+        # in the same order as with numpy's outer products
+        (px, py), (vx, vy) = np.dot(self.ad, self.state.T, out=self._ad_state).tolist()
         u0, u1 = self.u_prev
         b00, b01, b10, b11 = self._b
         vx, vy = (vx + u0 * b01) + z0 * b11, (vy + u1 * b01) + z1 * b11
@@ -310,14 +323,16 @@ class StrideCombTrigger:
         row = (c * vx + s * vy, -s * vx + c * vy)
         hist, grid = self.hist, self.grid_s
         count = self.count
+        gain = self.use_gain  # the velocity changes over H are the gain's regression data only
         if count < self.n_hist:
             k = count
         else:
             hist[:-1] = hist[1:]
-            self.ah[:-1] = self.ah[1:]
+            if gain:
+                self.ah[:-1] = self.ah[1:]
             k = self.n_hist - 1
         hist[k] = row
-        if k >= self.lag_h:
+        if gain and k >= self.lag_h:
             fb, lb = hist[k - self.lag_h].tolist()
             self.ah[k] = (row[0] - fb, row[1] - lb)
         count += 1
