@@ -43,7 +43,7 @@ import numpy as np
 from sim.scenario import Scenario
 from sim.tune_trigger import closed_loop_inputs
 from walker_qp.config import TriggerConfig
-from walker_qp.learned import FEATURES, LATERAL_ODD, SCHEMA, GridFeatures, TreeEnsemble
+from walker_qp.learned import DECISIONS, FEATURES, LATERAL_ODD, SCHEMA, GridFeatures, TreeEnsemble
 from walker_qp.triggers import TriggerInputs
 
 #: Columns of a recording's ``inputs``.
@@ -52,6 +52,10 @@ COLUMNS = ("t", "reading_x", "reading_y", "walker_x", "walker_y", "heading", "u_
 EVENT_GAP_S = 2.0
 #: Persistences tried [grid samples].
 PERSISTS = (1, 2, 3, 5, 8, 12, 16, 20)
+#: References tried by the CUSUM decision (``--decision cusum``) [log-odds]: -1 to 5 in steps of 0.25.
+CUSUM_KS = tuple(0.25 * i for i in range(-4, 21))
+#: Decision intervals tried by the CUSUM decision [log-odds x grid samples]: 0.2 to 200, 241 log-spaced.
+CUSUM_HS = tuple(float(v) for v in np.geomspace(0.2, 200.0, 241))
 #: False-alarm budgets whose out-of-fold trade-off is reported beside the chosen one [per hour].
 TRADEOFF_BUDGETS = (1.0, 5.0, 10.0, 30.0, 80.0)
 
@@ -344,6 +348,43 @@ def runmin(s: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+def cusum(s: np.ndarray, k: float) -> np.ndarray:
+    """Page's CUSUM of the scores ``s`` over the reference ``k`` (the run-time rule's statistic, vectorised):
+    ``S_n = max(0, S_{n-1} + s_n - k)``, and ``S_n = 0`` where ``s_n`` is not finite (a sample not
+    judged, or a feature row that is not finite: the state is reset).
+
+    Within a run of finite samples ``S_n = C_n - min(0, min_{j <= n} C_j)``, ``C`` the cumulative sum
+    of the increments (Lindley's recursion); equal to the sequential form to rounding (1e-12 here).
+    """
+    out = np.zeros(s.shape)
+    bad = np.flatnonzero(~np.isfinite(s))
+    inc = np.where(np.isfinite(s), s, 0.0) - k
+    starts = np.concatenate(([0], bad + 1))
+    ends = np.concatenate((bad, [s.size]))
+    for a, b in zip(starts, ends, strict=True):
+        if b > a:
+            c = np.cumsum(inc[a:b])
+            out[a:b] = c - np.minimum(np.minimum.accumulate(c), 0.0)
+    return out
+
+
+def decide(score: np.ndarray, warm: np.ndarray, decision: dict[str, Any]) -> np.ndarray:
+    """Per grid sample: the run-time rule (:class:`walker_qp.learned.LearnedTrigger`) declares a fall.
+
+    ``decision`` holds the model file's decision keys: ``decision = "persist"`` (the default, and
+    every model file before session 8): the score over ``threshold`` for ``persist`` samples in a row;
+    ``decision = "cusum"``: Page's test on the log-odds, :func:`cusum` with ``cusum_k``, at or over
+    ``cusum_h``.  A sample not judged (not warm) or a score that is not
+    finite is never a fall and resets the state.
+    """
+    ok = np.where(warm & np.isfinite(score), score, -np.inf)
+    if decision.get("decision", "persist") == "cusum":
+        s = cusum(ok, float(decision["cusum_k"]))
+        over: np.ndarray = s >= float(decision["cusum_h"])
+        return over
+    return runmin(ok, int(decision["persist"])) > float(decision["threshold"])
+
+
 def events(t: np.ndarray, over: np.ndarray) -> list[float]:
     """Times of the rising edges of ``over``, merged within :data:`EVENT_GAP_S`."""
     edge = np.flatnonzero(over & ~np.concatenate(([False], over[:-1])))
@@ -355,16 +396,15 @@ def events(t: np.ndarray, over: np.ndarray) -> list[float]:
 
 
 def trial_outcome(
-    rec: dict[str, Any], rep: Replay, score: np.ndarray, threshold: float, persist: int
+    rec: dict[str, Any], rep: Replay, score: np.ndarray, decision: dict[str, Any]
 ) -> tuple[int, float | None]:
-    """One trial offline, one decision: (false triggers, latency of the detection [s] or None).
+    """One trial offline, one decision (:func:`decide`): (false triggers, latency of the detection [s] or None).
 
     False: the events of a no-fall session, and those of a fall trial before its onset; the
     detection: the first event at or after the onset and not after the patient fell (a trigger
     held since before the onset is a false one).
     """
-    ok = np.where(rep.warm & np.isfinite(score), score, -np.inf)
-    ev = events(rep.t, runmin(ok, persist) > threshold)
+    ev = events(rep.t, decide(score, rep.warm, decision))
     onset = rec["onset"]
     if math.isnan(onset):
         return len(ev), None
@@ -374,13 +414,13 @@ def trial_outcome(
 
 
 def figures(
-    recs: list[dict[str, Any]], reps: list[Replay], scores: list[np.ndarray], threshold: float, persist: int
+    recs: list[dict[str, Any]], reps: list[Replay], scores: list[np.ndarray], decision: dict[str, Any]
 ) -> dict[str, Any]:
     """False triggers per hour of walking, falls detected (by direction), latency: offline, one decision."""
     hours = sum(float(r["walking"][: _onset_index(r)].sum()) * r["dt_s"] for r in recs) / 3600.0
     false, lat, det, n = 0, [], {}, {}  # type: tuple[int, list[float], dict[str, int], dict[str, int]]
     for r, rep, s in zip(recs, reps, scores, strict=True):
-        f, latency = trial_outcome(r, rep, s, threshold, persist)
+        f, latency = trial_outcome(r, rep, s, decision)
         false += f
         if math.isnan(r["onset"]):
             continue
@@ -404,14 +444,14 @@ def figures(
 
 
 def rate_agreement(
-    groups: dict[float, tuple[list[dict[str, Any]], list[Replay], list[np.ndarray]]], threshold: float, persist: int
+    groups: dict[float, tuple[list[dict[str, Any]], list[Replay], list[np.ndarray]]], decision: dict[str, Any]
 ) -> dict[str, Any]:
     """The same decision at every rate: over the trials recorded at all of ``groups``' rates, a fall
     detected at all or at none, a trial with a false trigger at all or at none (counted apart)."""
     out: dict[str, dict[str, tuple[bool, bool]]] = {}
     for rate, (recs, reps, scores) in groups.items():
         out[f"{rate:g}"] = {
-            r["name"]: ((o := trial_outcome(r, rep, s, threshold, persist))[1] is not None, o[0] > 0)
+            r["name"]: ((o := trial_outcome(r, rep, s, decision))[1] is not None, o[0] > 0)
             for r, rep, s in zip(recs, reps, scores, strict=True)
         }
     names = set.intersection(*(set(v) for v in out.values())) if out else set()
@@ -446,30 +486,98 @@ def choose_decision(
     scores: list[np.ndarray],
     budget_per_hour: float,
     persists: tuple[int, ...],
-) -> tuple[float, int, dict[str, Any]]:
-    """The (threshold, persistence) that detects the most tuning falls with at most ``budget_per_hour``
-    false triggers per hour of tuning walking (ties: the lower latency p95)."""
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The persistence rule's decision keys (``threshold``, ``persist``) that detect the most tuning
+    falls with at most ``budget_per_hour`` false triggers per hour of tuning walking (ties: the lower
+    latency p95), and their figures."""
     allv = np.concatenate([s[np.isfinite(s)] for s in scores])
     grid = np.unique(np.quantile(allv, np.linspace(0.90, 1.0, 401)))
-    best: tuple[float, int, dict[str, Any]] | None = None
+    best: tuple[dict[str, Any], dict[str, Any]] | None = None
     for k in persists:
-        lo, hi = 0, grid.size - 1  # false triggers fall as the threshold rises: bisect the budget
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if figures(recs, reps, scores, float(grid[mid]), k)["false_triggers_per_hour"] <= budget_per_hour:
-                hi = mid
-            else:
-                lo = mid + 1
-        th = float(grid[lo])
-        fig = figures(recs, reps, scores, th, k)
+
+        def rule(i: int, k: int = k) -> dict[str, Any]:
+            return {"decision": "persist", "threshold": float(grid[i]), "persist": k}
+
+        dec = rule(_bisect_budget(recs, reps, scores, budget_per_hour, rule, grid.size))
+        fig = figures(recs, reps, scores, dec)
         if fig["false_triggers_per_hour"] > budget_per_hour:
             continue
         key = (fig["detected"], -(fig["latency_s_p95"] or math.inf))
-        if best is None or key > (best[2]["detected"], -(best[2]["latency_s_p95"] or math.inf)):
-            best = (th, k, fig)
+        if best is None or key > (best[1]["detected"], -(best[1]["latency_s_p95"] or math.inf)):
+            best = (dec, fig)
     if best is None:
         raise RuntimeError("no threshold meets the budget")
     return best
+
+
+def _bisect_budget(
+    recs: list[dict[str, Any]],
+    reps: list[Replay],
+    scores: list[np.ndarray],
+    budget_per_hour: float,
+    rule: Any,
+    n: int,
+) -> int:
+    """The smallest index ``i`` of a grid of ``n`` ever stricter decisions ``rule(i)`` whose false triggers
+    are within the budget (the last one, ``n - 1``, if none is)."""
+    lo, hi = 0, n - 1  # false triggers fall as the decision gets stricter: bisect the budget
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if figures(recs, reps, scores, rule(mid))["false_triggers_per_hour"] <= budget_per_hour:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+def choose_cusum(
+    recs: list[dict[str, Any]],
+    reps: list[Replay],
+    scores: list[np.ndarray],
+    budget_per_hour: float,
+    ks: tuple[float, ...],
+    min_detected: int,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Page's test on the log-odds (``decision = "cusum"``): for each reference ``k`` of ``ks`` the smallest
+    decision interval ``h`` (:data:`CUSUM_HS`) with at most ``budget_per_hour`` false triggers per hour of
+    tuning walking; of those that detect at least ``min_detected`` tuning falls (the persistence rule's
+    count on the same scores), the lowest latency p95, then p50 (if none does: the most falls detected)."""
+    best: tuple[tuple[Any, ...], dict[str, Any], dict[str, Any]] | None = None
+    for k in ks:
+
+        def rule(i: int, k: float = k) -> dict[str, Any]:
+            return {"decision": "cusum", "cusum_k": float(k), "cusum_h": CUSUM_HS[i]}
+
+        dec = rule(_bisect_budget(recs, reps, scores, budget_per_hour, rule, len(CUSUM_HS)))
+        fig = figures(recs, reps, scores, dec)
+        if fig["false_triggers_per_hour"] > budget_per_hour or not fig["detected"]:
+            continue
+        met = fig["detected"] >= min_detected
+        key = (
+            (met, -fig["latency_s_p95"], -fig["latency_s_p50"])
+            if met
+            else (met, fig["detected"], -fig["latency_s_p95"])
+        )
+        if best is None or key > best[0]:
+            best = (key, dec, fig)
+    if best is None:
+        raise RuntimeError("no CUSUM decision meets the budget")
+    return best[1], best[2]
+
+
+def cusum_tradeoff(
+    recs: list[dict[str, Any]], reps: list[Replay], scores: list[np.ndarray], budget_per_hour: float, k: float
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The chosen reference ``k`` with the smallest decision interval within another budget (the trade-off table)."""
+
+    def rule(i: int) -> dict[str, Any]:
+        return {"decision": "cusum", "cusum_k": k, "cusum_h": CUSUM_HS[i]}
+
+    dec = rule(_bisect_budget(recs, reps, scores, budget_per_hour, rule, len(CUSUM_HS)))
+    fig = figures(recs, reps, scores, dec)
+    if fig["false_triggers_per_hour"] > budget_per_hour:
+        raise RuntimeError("no decision interval meets the budget")
+    return dec, fig
 
 
 def _git_commit() -> str:
@@ -518,6 +626,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trees", type=int, default=200, help="boosting iterations (one tree each)")
     p.add_argument("--depth", type=int, default=4, help="largest tree depth")
     p.add_argument("--budget-per-hour", type=float, default=1.0, help="false triggers per hour of tuning walking")
+    p.add_argument(
+        "--decision",
+        choices=DECISIONS,
+        default="persist",
+        help="persist: the score over a threshold for a number of grid samples (most falls detected); cusum: "
+        "Page's test on the log-odds (at least the persistence rule's falls detected, the lowest latency p95)",
+    )
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--cache", type=Path, default=None, help="directory for the recordings (.npz)")
     p.add_argument("--out", type=Path, default=None, help="write the model JSON here")
@@ -574,27 +689,52 @@ def main(argv: list[str] | None = None) -> int:
         return [r for g in keep for r in recs[g]], [r for g in keep for r in reps[g]], [c for g in keep for c in oof[g]]
 
     all_recs, all_reps, all_oof = pooled(groups)
-    th, persist, fig = choose_decision(all_recs, all_reps, all_oof, args.budget_per_hour, PERSISTS)
-    per_seed = {str(s): figures(*pooled([g for g in groups if g[0] == s]), th, persist) for s in args.seeds}
-    per_rate = {f"{r:g}": figures(*pooled([g for g in groups if g[1] == r]), th, persist) for r in args.rates}
-    per_group = {f"{g[0]} at {g[1]:g} Hz": figures(*pooled([g]), th, persist) for g in groups}
-    agreement = rate_agreement({r: pooled([g for g in groups if g[1] == r]) for r in args.rates}, th, persist)
+    # the persistence rule (always chosen: its keys are in every model file, and it is the reference of cusum)
+    persist_dec, persist_fig = choose_decision(all_recs, all_reps, all_oof, args.budget_per_hour, PERSISTS)
+    dec, fig = persist_dec, persist_fig
+    if args.decision == "cusum":
+        dec, fig = choose_cusum(
+            all_recs, all_reps, all_oof, args.budget_per_hour, CUSUM_KS, int(persist_fig["detected"])
+        )
+    th, persist = float(persist_dec["threshold"]), int(persist_dec["persist"])
+    per_seed = {str(s): figures(*pooled([g for g in groups if g[0] == s]), dec) for s in args.seeds}
+    per_rate = {f"{r:g}": figures(*pooled([g for g in groups if g[1] == r]), dec) for r in args.rates}
+    per_group = {f"{g[0]} at {g[1]:g} Hz": figures(*pooled([g]), dec) for g in groups}
+    agreement = rate_agreement({r: pooled([g for g in groups if g[1] == r]) for r in args.rates}, dec)
     tradeoff = []  # what a looser budget would buy (out of fold, tuning)
     for budget in sorted({*TRADEOFF_BUDGETS, args.budget_per_hour}):
         try:
-            b_th, b_k, b_fig = choose_decision(all_recs, all_reps, all_oof, budget, PERSISTS)
+            if args.decision == "cusum":
+                b_dec, b_fig = cusum_tradeoff(all_recs, all_reps, all_oof, budget, float(dec["cusum_k"]))
+            else:
+                b_dec, b_fig = choose_decision(all_recs, all_reps, all_oof, budget, PERSISTS)
         except RuntimeError:
             continue
-        tradeoff.append({"budget_per_hour": budget, "threshold": round(b_th, 4), "persist": b_k, **b_fig})
+        shown = {k: round(v, 4) if isinstance(v, float) else v for k, v in b_dec.items() if k != "decision"}
+        tradeoff.append({"budget_per_hour": budget, **shown, **b_fig})
     x, y, w = training_set(all_recs, all_reps, args.label_s, args.neg_every, args.forward_weight)
     model = fit_model(x, y, w, args.model, params)
     final = TreeEnsemble(_with_decision(model, th, persist))
-    in_sample = figures(all_recs, all_reps, [final.scores(r.x) for r in all_reps], th, persist)
+    in_sample = figures(all_recs, all_reps, [final.scores(r.x) for r in all_reps], dec)
+    if args.decision == "cusum":
+        how = (
+            f"Page's test on the log-odds, S = max(0, S + score - cusum_k), a fall at S >= cusum_h: for each "
+            f"cusum_k of {CUSUM_KS[0]:g} to {CUSUM_KS[-1]:g} [log-odds] the smallest cusum_h within the budget; of "
+            "those detecting at least the persistence rule's tuning falls (chosen beside it, its threshold and "
+            "persist kept in the file), the lowest latency p95, then p50"
+        )
+    else:
+        how = "threshold and persist: most tuning falls detected"
     out = {
         "schema": SCHEMA,
         "features": list(FEATURES),
         "threshold": th,
         "persist": persist,
+        **(
+            {"decision": "cusum", "cusum_k": dec["cusum_k"], "cusum_h": dec["cusum_h"]}
+            if args.decision == "cusum"
+            else {}
+        ),
         **model,
         "provenance": {
             "seeds": args.seeds,
@@ -608,13 +748,13 @@ def main(argv: list[str] | None = None) -> int:
             "neg_every": args.neg_every,
             "forward_weight": args.forward_weight,
             "params": {k: v for k, v in params.items() if (k == "C") == (args.model == "logistic")},
-            "decision": f"threshold and persist chosen on leave-one-seed-out scores (every rate of a seed held out "
-            f"together) for <= {args.budget_per_hour} false triggers per hour of tuning walking (all rates pooled), "
-            "most tuning falls detected",
+            "decision": f"chosen on leave-one-seed-out scores (every rate of a seed held out together) for <= "
+            f"{args.budget_per_hour} false triggers per hour of tuning walking (all rates pooled); {how}",
             "fit_date_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "commit": _git_commit(),
             "training_samples": int(x.shape[0]),
             "tuning_out_of_fold": fig,
+            **({"tuning_out_of_fold_persist": persist_fig} if args.decision == "cusum" else {}),
             "tuning_out_of_fold_per_seed": per_seed,
             "tuning_out_of_fold_per_rate": per_rate,
             "tuning_out_of_fold_per_seed_and_rate": per_group,
@@ -640,7 +780,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         json.dumps(
-            {"threshold": th, "persist": persist, **summary, "in_sample": in_sample, "tradeoff": tradeoff}, indent=1
+            {
+                **dec,
+                "persist_rule": persist_dec,
+                "persist_rule_figures": persist_fig,
+                **summary,
+                "in_sample": in_sample,
+                "tradeoff": tradeoff,
+            },
+            indent=1,
         )
     )
     return 0

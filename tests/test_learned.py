@@ -18,9 +18,10 @@ import pytest
 
 from sim.scenario import Scenario, shipped
 from sim.train_detector import events as offline_events
-from sim.train_detector import labels, main, mirror, record, replay, runmin
+from sim.train_detector import cusum, decide, labels, main, mirror, record, replay, runmin
 from tests.gait import synthetic_gait as _gait
 from walker_qp.config import TriggerConfig, WalkerConfig
+from walker_qp.errors import ConfigError
 from walker_qp.learned import (
     FEATURES,
     MODEL_PATH,
@@ -246,6 +247,139 @@ def test_offline_decision_rule_is_the_run_time_rule():
     assert offline_events(np.arange(8) * 0.01, over) == [0.06]
     trig = LearnedTrigger(CFG, 0.01, _stump(0.1))
     assert trig.persist == 2
+
+
+# -- the decision rules on scripted scores (persist, and Page's test on the log-odds) ---------------
+
+
+class _ScriptedRows:
+    """Stands in for :class:`GridFeatures`: every cycle a new, warm grid sample (``warm`` settable)."""
+
+    def __init__(self) -> None:
+        self.x = np.zeros(len(FEATURES))
+        self.warm = True
+        self.t_s = 0.0
+
+    def update(self, inp: TriggerInputs) -> bool:
+        return True
+
+    def reset(self) -> None:
+        pass
+
+
+class _ScriptedScores:
+    """Stands in for :class:`TreeEnsemble`: the given log-odds, one per grid sample."""
+
+    def __init__(self, seq: list[float]) -> None:
+        self.seq = list(seq)
+
+    def score(self, x: np.ndarray) -> float:
+        return self.seq.pop(0)
+
+
+def _cusum_model(k: float, h: float) -> dict:
+    return {**_stump(0.1), "decision": "cusum", "cusum_k": k, "cusum_h": h}
+
+
+def _fired(model: dict, seq: list[float], cold: tuple[int, ...] = ()) -> tuple[list[int], LearnedTrigger]:
+    """The grid samples (indices) on which the trigger declares a fall, fed ``seq`` as its scores
+    (samples in ``cold`` are not warm)."""
+    trig = LearnedTrigger(CFG, 0.01, model)
+    rows = _ScriptedRows()
+    trig.features = rows  # type: ignore[assignment]
+    trig.ensemble = _ScriptedScores(seq)  # type: ignore[assignment]
+    inp = synthetic_gait(100.0, 0.05)[0]
+    out = []
+    for i in range(len(seq)):
+        rows.warm = i not in cold
+        if not rows.warm:
+            trig.ensemble.seq.pop(0)  # type: ignore[attr-defined]
+        if trig.update(inp):
+            out.append(i)
+    return out, trig
+
+
+def test_cusum_fires_soon_far_over_the_reference_and_late_just_over_it():
+    """Page's test ``S = max(0, S + score - k)``, a fall at ``S >= h``; k = 2 log-odds, h = 6: a score of
+    8 (6 over) fires on the first sample, 5 (3 over) on the second, 4 on the third, 2.5 (0.5 over) on the
+    twelfth; 2 (the reference itself) never; the persistence rule (threshold 0, persist 2) fires on the
+    second sample of any of them."""
+    model = _cusum_model(2.0, 6.0)
+    assert _fired(model, [8.0] * 3)[0] == [0, 1, 2]  # fires on every sample while S >= h
+    assert _fired(model, [5.0] * 3)[0] == [1, 2]
+    assert _fired(model, [4.0] * 4)[0] == [2, 3]
+    assert _fired(model, [2.5] * 14)[0] == [11, 12, 13]
+    assert _fired(model, [2.0] * 50)[0] == []
+    assert _fired(model, [1.9] * 50)[1].cusum == 0.0  # never below 0
+    for seq in ([8.0] * 3, [5.0] * 3, [2.5] * 14):
+        assert _fired(_stump(0.1), seq)[0][0] == 1  # the old rule: persist 2 grid samples over 0
+
+
+def test_cusum_a_score_under_the_reference_takes_evidence_away_and_nan_resets():
+    model = _cusum_model(2.0, 6.0)
+    # 5, 1, 5, 3: S = 3, 2, 5, 6 -> a fall on the fourth sample (the persistence rule would restart at 1)
+    fired, trig = _fired(model, [5.0, 1.0, 5.0, 3.0])
+    assert fired == [3] and trig.cusum == pytest.approx(6.0) and trig.value == pytest.approx(0.0)
+    assert _fired({**_stump(0.1), "threshold": 1.5}, [5.0, 1.0, 5.0, 3.0])[0] == [3]  # persist 2: samples 2, 3
+    assert _fired({**_stump(0.1), "threshold": 3.5}, [5.0, 1.0, 5.0, 3.0])[0] == []
+    # a NaN score is never a fall and resets S: 5, NaN, 5 -> 3, 0, 3; then 5 -> 6 fires
+    fired, trig = _fired(model, [5.0, math.nan, 5.0, 5.0])
+    assert fired == [3]
+    fired, trig = _fired(model, [5.0, 5.0, math.nan])
+    assert fired == [1] and trig.cusum == 0.0 and trig.fired_axis == "" and math.isnan(trig.value)
+    # a sample that is not judged (warm-up) resets too
+    assert _fired(model, [5.0, 5.0, 5.0, 5.0], cold=(1,))[0] == [3]
+
+
+def test_the_old_model_file_decides_by_its_persistence_and_offline_equals_run_time():
+    """A model file without a ``decision`` key (every file before session 8) decides by ``threshold`` and
+    ``persist`` exactly as before; ``decision = "persist"`` is the same; the training script's offline
+    :func:`decide` fires on the same grid samples as the run-time trigger for both rules."""
+    rng = np.random.default_rng(11)
+    seq = rng.normal(1.0, 2.0, size=400)
+    seq[rng.integers(0, 400, size=12)] = math.nan
+    cold = tuple(int(i) for i in rng.integers(0, 400, size=8))
+    warm = np.array([i not in cold for i in range(seq.size)])
+    old = _stump(0.1)  # threshold 0, persist 2, no decision key
+    assert "decision" not in old
+    old_fired = _fired(old, seq.tolist(), cold)[0]
+    ok = np.where(warm & np.isfinite(seq), seq, -np.inf)
+    assert old_fired == np.flatnonzero(runmin(ok, 2) > 0.0).tolist() and len(old_fired) > 20
+    assert _fired({**old, "decision": "persist"}, seq.tolist(), cold)[0] == old_fired
+    assert np.flatnonzero(decide(seq, warm, old)).tolist() == old_fired
+    model = _cusum_model(2.0, 6.0)
+    run_time = _fired(model, seq.tolist(), cold)[0]
+    assert np.flatnonzero(decide(seq, warm, model)).tolist() == run_time and 0 < len(run_time) != len(old_fired)
+    # the vectorised statistic is the sequential recursion
+    s_seq, ref = 0.0, []
+    for v, w in zip(seq, warm, strict=True):
+        s_seq = max(0.0, s_seq + v - 2.0) if (w and math.isfinite(v)) else 0.0
+        ref.append(s_seq)
+    np.testing.assert_allclose(cusum(ok, 2.0), ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "breakage, message",
+    [
+        (lambda m: m.update(decision="sprt"), "decision"),
+        (lambda m: m.pop("cusum_k"), "cusum_k"),
+        (lambda m: m.update(cusum_k=float("nan")), "cusum_k"),
+        (lambda m: m.update(cusum_k=True), "cusum_k"),
+        (lambda m: m.update(cusum_k="2"), "cusum_k"),
+        (lambda m: m.pop("cusum_h"), "cusum_h"),
+        (lambda m: m.update(cusum_h=0.0), "cusum_h"),
+        (lambda m: m.update(cusum_h=-1.0), "cusum_h"),
+        (lambda m: m.update(cusum_h=float("inf")), "cusum_h"),
+    ],
+)
+def test_a_broken_decision_is_refused_naming_what_is_wrong(breakage, message):
+    model = _cusum_model(2.0, 6.0)
+    validate_model(model)
+    breakage(model)
+    with pytest.raises(ConfigError, match=message):
+        validate_model(model)
+    with pytest.raises(ConfigError, match=message):
+        LearnedTrigger(CFG, 0.01, model)
 
 
 # -- synthetic gait: quiet, rate independent, a stumble fires -------------------------------------------

@@ -41,12 +41,22 @@ The model is a gradient-boosted ensemble of shallow regression trees (or a logis
 regression) exported to JSON (``walker_qp/data/learned_detector.json``, with its
 provenance: tuning seeds, features, fit date, tuning figures).  The run time is numpy
 only: each tree is walked to its leaf, the leaves' values summed into a log-odds
-score.  A fall is declared when the score exceeds the model file's ``threshold`` for
-``persist`` consecutive grid samples; both were chosen on the tuning population for a
-stated false-alarm budget (the model file says which).  An invalid cycle (a NaN reading:
-the force is invalid; a NaN heading, odometry or twist) is no sample, as in the stride comb:
-the interval's next valid cycle is its point sample; a feature row that is not finite is
-never a fall and resets the persistence.
+score.  The model file's ``decision`` key names the rule that turns the scores into a fall
+(:data:`DECISIONS`; both chosen on the tuning population for a stated false-alarm budget, the
+model file says which):
+
+* ``"persist"`` (the default, and every model file before session 8): the score over
+  ``threshold`` for ``persist`` consecutive grid samples;
+* ``"cusum"``: Page's sequential test (CUSUM) on the log-odds, ``S = max(0, S + score -
+  cusum_k)``, a fall when ``S >= cusum_h``.  ``cusum_k`` [log-odds] is the reference a score
+  must exceed to count as evidence of a fall, ``cusum_h`` [log-odds x grid samples] the
+  evidence summed over the samples that declares one.  A score far over the reference fires
+  in a sample or two, one just over it after many (``cusum_h / (score - cusum_k)``); a score
+  under it takes evidence away instead of restarting the count.
+
+An invalid cycle (a NaN reading: the force is invalid; a NaN heading, odometry or twist) is no
+sample, as in the stride comb: the interval's next valid cycle is its point sample; a feature
+row that is not finite is never a fall and resets the decision's state.
 """
 
 from __future__ import annotations
@@ -62,6 +72,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from walker_qp.config import TriggerConfig
+from walker_qp.errors import ConfigError
 from walker_qp.stride_comb import StrideCombTrigger
 from walker_qp.xcom import G_MPS2
 
@@ -74,6 +85,8 @@ Array = NDArray[np.float64]
 MODEL_PATH = Path(__file__).resolve().parent / "data" / "learned_detector.json"
 #: Model-file schema version this module reads.
 SCHEMA = 1
+#: The decision rules a model file may name (its ``decision`` key; absent: ``"persist"``).
+DECISIONS: tuple[str, ...] = ("persist", "cusum")
 #: Feature names, in the order of :attr:`GridFeatures.x` (units in the module docstring).
 FEATURES: tuple[str, ...] = (
     "r_fwd",
@@ -376,17 +389,22 @@ class TreeEnsemble:
 
 
 def validate_model(model: dict[str, Any]) -> None:
-    """Raise ``ValueError`` naming what is wrong unless ``model`` is a usable model file."""
+    """Raise :class:`~walker_qp.errors.ConfigError` (a ``ValueError``) naming what is wrong unless
+    ``model`` is a usable model file."""
     try:
         _validate(model)
     except (TypeError, KeyError, AttributeError, IndexError) as e:  # a malformed file is refused, not a crash
-        raise ValueError(f"learned detector model: malformed ({type(e).__name__}: {e})") from e
+        raise ConfigError(f"learned detector model: malformed ({type(e).__name__}: {e})") from e
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _validate(model: dict[str, Any]) -> None:
     def need(cond: bool, what: str) -> None:
         if not cond:
-            raise ValueError(f"learned detector model: {what}")
+            raise ConfigError(f"learned detector model: {what}")
 
     need(isinstance(model, dict), "not a JSON object")
     need(model.get("schema") == SCHEMA, f"schema {model.get('schema')!r}, expected {SCHEMA}")
@@ -395,6 +413,11 @@ def _validate(model: dict[str, Any]) -> None:
     need(model.get("compare", "float32") in ("float32", "float64"), "compare must be float32 or float64")
     need(isinstance(model.get("threshold"), (int, float)) and math.isfinite(model["threshold"]), "threshold")
     need(isinstance(model.get("persist"), int) and model["persist"] >= 1, "persist must be an integer >= 1")
+    decision = model.get("decision", "persist")
+    need(decision in DECISIONS, f"decision {decision!r} is not one of {DECISIONS}")
+    if decision == "cusum":
+        need(_number(model.get("cusum_k")), "cusum_k (the reference log-odds) must be a finite number")
+        need(_number(model.get("cusum_h")) and model["cusum_h"] > 0, "cusum_h must be a finite number > 0")
     prov = model.get("provenance", {})
     need(isinstance(prov, dict) and bool(prov.get("seeds")), "provenance.seeds missing")
     nf = len(FEATURES)
@@ -448,12 +471,18 @@ def packaged_model(path: Path | str | None = None) -> tuple[dict[str, Any], Tree
 
 
 class LearnedTrigger:
-    """``trigger.kind = "learned"``: the model's score over its threshold for ``persist`` grid samples.
+    """``trigger.kind = "learned"``: the model's score, decided by the model file's rule (see the module docstring).
 
     Attributes
     ----------
     score
         The newest grid sample's log-odds (NaN until the first judged sample).
+    decision
+        The model file's rule: ``"persist"`` or ``"cusum"`` (:data:`DECISIONS`).
+    over
+        ``persist``: grid samples in a row over ``threshold``.
+    cusum
+        ``cusum``: Page's statistic ``S`` [log-odds x grid samples] (0 after a reset).
     fired_axis
         ``forward``/``backward``/``left``/``right``: the sign of the larger comb-residual ratio.
     """
@@ -468,6 +497,9 @@ class LearnedTrigger:
             self.model, self.ensemble = model, TreeEnsemble(model)
         self.threshold = float(self.model["threshold"])
         self.persist = int(self.model["persist"])
+        self.decision = str(self.model.get("decision", "persist"))
+        self.cusum_k = float(self.model.get("cusum_k", math.nan))
+        self.cusum_h = float(self.model.get("cusum_h", math.nan))
         self.features = GridFeatures(cfg)
         self.reset()
 
@@ -475,12 +507,16 @@ class LearnedTrigger:
         """Forget every state (re-arm after a release)."""
         self.features.reset()
         self.over = 0
+        self.cusum = 0.0
         self.score = math.nan
         self.fired_axis = ""
 
     @property
     def value(self) -> float:
-        """The newest log-odds score minus the threshold (> 0: over it)."""
+        """The decision's margin (> 0: over): ``persist``, the newest log-odds minus ``threshold``;
+        ``cusum``, the statistic ``S`` minus ``cusum_h`` (NaN until the first judged sample)."""
+        if self.decision == "cusum":
+            return self.cusum - self.cusum_h if math.isfinite(self.score) else math.nan
         return self.score - self.threshold
 
     def update(self, inp: TriggerInputs) -> bool:
@@ -491,15 +527,26 @@ class LearnedTrigger:
             return False
         if not feats.warm:
             self.over = 0
+            self.cusum = 0.0
             return False
         s = self.ensemble.score(feats.x)
         self.score = s
-        if not s > self.threshold:  # NaN is never a fall
+        if not math.isfinite(s):  # NaN is never a fall, and resets the state
             self.over = 0
+            self.cusum = 0.0
             return False
-        self.over += 1
-        if self.over < self.persist:
-            return False
+        if self.decision == "cusum":
+            # Page's test: the evidence over the reference, summed, never below 0
+            self.cusum = max(0.0, self.cusum + (s - self.cusum_k))
+            if not self.cusum >= self.cusum_h:
+                return False
+        else:
+            if not s > self.threshold:
+                self.over = 0
+                return False
+            self.over += 1
+            if self.over < self.persist:
+                return False
         x = feats.x
         zf, zl = float(x[2]), float(x[3])
         if abs(zf) >= abs(zl):
