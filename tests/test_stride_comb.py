@@ -244,11 +244,10 @@ def test_onset_phase_sweep_no_trigger_comes_early_and_most_are_detected(sweep_ro
     assert len(detected) >= 10, [r["scenario"] for r in sweep_rows if not _detected(r)]
 
 
-#: Known misses of the prompt-detection test, by trigger (strict xfail: it says so when they are fixed).
-PROMPT_KNOWN = {
-    "learned": "session-7 model: all 15 detected but 1 within 0.15 s (latencies 0.15-0.22 s, one 0.46 s; "
-    "the session-6 model: 9 of 13 within 0.15 s); its 12-sample persistence: issue 11 latency not met",
-}
+#: Known misses of the prompt-detection test, by trigger (strict xfail: it says so when they are fixed).  The
+#: learned default passes since session 8 (Page's test on its log-odds: 12 of 15 within 0.15 s, 0.08-0.163 s;
+#: with the 12-sample persistence 1 of 15, 0.15-0.22 s and one 0.46 s).
+PROMPT_KNOWN: dict[str, str] = {}
 
 
 def test_onset_phase_sweep_detections_are_prompt(sweep_rows, trigger, request):
