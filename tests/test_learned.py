@@ -472,9 +472,13 @@ def test_the_sway_features_see_the_stride_stop_that_its_prediction_does_not():
 #: decides the same on 8 of those 9 (7, ``steady_right``, is still detected at 100 Hz only); these
 #: five are the test's.  The session-7 model (the sway features, the 0.5 s label) decides the same on
 #: four of them and detects 16, ``stop_forward``, at 1000 Hz only (0.42 s after the onset): a known
-#: disagreement, strict xfail (the test says so when it agrees again).
+#: disagreement, strict xfail (the test says so when it agrees again); still so with Page's test on the
+#: log-odds (session 8: at 1000 Hz only, 0.39 s).
 RATE_TRIALS = [0, 16, 20, 30, 34]
-_RATE_KNOWN = {16: "session-7 model: pfall_101_0017_stop_forward detected at 1000 Hz only (0.42 s), not at 100 Hz"}
+_RATE_KNOWN = {
+    16: "session-7 model: pfall_101_0017_stop_forward detected at 1000 Hz only (0.42 s; session 8's CUSUM "
+    "decision: 0.39 s), not at 100 Hz"
+}
 
 
 @pytest.mark.parametrize(
@@ -487,8 +491,9 @@ _RATE_KNOWN = {16: "session-7 model: pfall_101_0017_stop_forward detected at 100
 def test_the_same_decision_at_100_and_1000_hz_on_tuning_falls(index):
     """Issue 11: the same decision at 100 and 1000 Hz, closed loop with the learned trigger, on tuning
     falls (to one second after the onset): no false trigger, detected at both rates or at neither,
-    and when detected the trigger times within 0.15 s (measured with the session-7 model: 0, -, 0,
-    0.05, 0.01 s; 16 is detected at 1000 Hz only, see :data:`RATE_TRIALS`; with the session-6 model
+    and when detected the trigger times within 0.15 s (measured with the session-8 decision: 0.02, -,
+    0, 0.05, 0.01 s, latencies 0.23-0.45, 0.12, 0.13 s; the session-7 model with its persistence: 0, -,
+    0, 0.05, 0.01 s; 16 is detected at 1000 Hz only, see :data:`RATE_TRIALS`; with the session-6 model
     0, 0.12, 0.01, -, 0 s, 30 missed at both)."""
     from sim.evaluation.runner import run_population_trial
     from sim.subjects import generate_population
