@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 
 from sim.scenario import Scenario, shipped
+from sim.train_detector import cusum, decide, labels, main, mirror, record, replay, runmin
 from sim.train_detector import events as offline_events
-from sim.train_detector import labels, main, mirror, record, replay, runmin
 from tests.gait import synthetic_gait as _gait
 from walker_qp.config import TriggerConfig, WalkerConfig
+from walker_qp.errors import ConfigError
 from walker_qp.learned import (
     FEATURES,
     MODEL_PATH,
@@ -248,6 +249,139 @@ def test_offline_decision_rule_is_the_run_time_rule():
     assert trig.persist == 2
 
 
+# -- the decision rules on scripted scores (persist, and Page's test on the log-odds) ---------------
+
+
+class _ScriptedRows:
+    """Stands in for :class:`GridFeatures`: every cycle a new, warm grid sample (``warm`` settable)."""
+
+    def __init__(self) -> None:
+        self.x = np.zeros(len(FEATURES))
+        self.warm = True
+        self.t_s = 0.0
+
+    def update(self, inp: TriggerInputs) -> bool:
+        return True
+
+    def reset(self) -> None:
+        pass
+
+
+class _ScriptedScores:
+    """Stands in for :class:`TreeEnsemble`: the given log-odds, one per grid sample."""
+
+    def __init__(self, seq: list[float]) -> None:
+        self.seq = list(seq)
+
+    def score(self, x: np.ndarray) -> float:
+        return self.seq.pop(0)
+
+
+def _cusum_model(k: float, h: float) -> dict:
+    return {**_stump(0.1), "decision": "cusum", "cusum_k": k, "cusum_h": h}
+
+
+def _fired(model: dict, seq: list[float], cold: tuple[int, ...] = ()) -> tuple[list[int], LearnedTrigger]:
+    """The grid samples (indices) on which the trigger declares a fall, fed ``seq`` as its scores
+    (samples in ``cold`` are not warm)."""
+    trig = LearnedTrigger(CFG, 0.01, model)
+    rows = _ScriptedRows()
+    trig.features = rows  # type: ignore[assignment]
+    trig.ensemble = _ScriptedScores(seq)  # type: ignore[assignment]
+    inp = synthetic_gait(100.0, 0.05)[0]
+    out = []
+    for i in range(len(seq)):
+        rows.warm = i not in cold
+        if not rows.warm:
+            trig.ensemble.seq.pop(0)  # type: ignore[attr-defined]
+        if trig.update(inp):
+            out.append(i)
+    return out, trig
+
+
+def test_cusum_fires_soon_far_over_the_reference_and_late_just_over_it():
+    """Page's test ``S = max(0, S + score - k)``, a fall at ``S >= h``; k = 2 log-odds, h = 6: a score of
+    8 (6 over) fires on the first sample, 5 (3 over) on the second, 4 on the third, 2.5 (0.5 over) on the
+    twelfth; 2 (the reference itself) never; the persistence rule (threshold 0, persist 2) fires on the
+    second sample of any of them."""
+    model = _cusum_model(2.0, 6.0)
+    assert _fired(model, [8.0] * 3)[0] == [0, 1, 2]  # fires on every sample while S >= h
+    assert _fired(model, [5.0] * 3)[0] == [1, 2]
+    assert _fired(model, [4.0] * 4)[0] == [2, 3]
+    assert _fired(model, [2.5] * 14)[0] == [11, 12, 13]
+    assert _fired(model, [2.0] * 50)[0] == []
+    assert _fired(model, [1.9] * 50)[1].cusum == 0.0  # never below 0
+    for seq in ([8.0] * 3, [5.0] * 3, [2.5] * 14):
+        assert _fired(_stump(0.1), seq)[0][0] == 1  # the old rule: persist 2 grid samples over 0
+
+
+def test_cusum_a_score_under_the_reference_takes_evidence_away_and_nan_resets():
+    model = _cusum_model(2.0, 6.0)
+    # 5, 1, 5, 3: S = 3, 2, 5, 6 -> a fall on the fourth sample (the persistence rule would restart at 1)
+    fired, trig = _fired(model, [5.0, 1.0, 5.0, 3.0])
+    assert fired == [3] and trig.cusum == pytest.approx(6.0) and trig.value == pytest.approx(0.0)
+    assert _fired({**_stump(0.1), "threshold": 1.5}, [5.0, 1.0, 5.0, 3.0])[0] == [3]  # persist 2: samples 2, 3
+    assert _fired({**_stump(0.1), "threshold": 3.5}, [5.0, 1.0, 5.0, 3.0])[0] == []
+    # a NaN score is never a fall and resets S: 5, NaN, 5 -> 3, 0, 3; then 5 -> 6 fires
+    fired, trig = _fired(model, [5.0, math.nan, 5.0, 5.0])
+    assert fired == [3]
+    fired, trig = _fired(model, [5.0, 5.0, math.nan])
+    assert fired == [1] and trig.cusum == 0.0 and trig.fired_axis == "" and math.isnan(trig.value)
+    # a sample that is not judged (warm-up) resets too
+    assert _fired(model, [5.0, 5.0, 5.0, 5.0], cold=(1,))[0] == [3]
+
+
+def test_the_old_model_file_decides_by_its_persistence_and_offline_equals_run_time():
+    """A model file without a ``decision`` key (every file before session 8) decides by ``threshold`` and
+    ``persist`` exactly as before; ``decision = "persist"`` is the same; the training script's offline
+    :func:`decide` fires on the same grid samples as the run-time trigger for both rules."""
+    rng = np.random.default_rng(11)
+    seq = rng.normal(1.0, 2.0, size=400)
+    seq[rng.integers(0, 400, size=12)] = math.nan
+    cold = tuple(int(i) for i in rng.integers(0, 400, size=8))
+    warm = np.array([i not in cold for i in range(seq.size)])
+    old = _stump(0.1)  # threshold 0, persist 2, no decision key
+    assert "decision" not in old
+    old_fired = _fired(old, seq.tolist(), cold)[0]
+    ok = np.where(warm & np.isfinite(seq), seq, -np.inf)
+    assert old_fired == np.flatnonzero(runmin(ok, 2) > 0.0).tolist() and len(old_fired) > 20
+    assert _fired({**old, "decision": "persist"}, seq.tolist(), cold)[0] == old_fired
+    assert np.flatnonzero(decide(seq, warm, old)).tolist() == old_fired
+    model = _cusum_model(2.0, 6.0)
+    run_time = _fired(model, seq.tolist(), cold)[0]
+    assert np.flatnonzero(decide(seq, warm, model)).tolist() == run_time and 0 < len(run_time) != len(old_fired)
+    # the vectorised statistic is the sequential recursion
+    s_seq, ref = 0.0, []
+    for v, w in zip(seq, warm, strict=True):
+        s_seq = max(0.0, s_seq + v - 2.0) if (w and math.isfinite(v)) else 0.0
+        ref.append(s_seq)
+    np.testing.assert_allclose(cusum(ok, 2.0), ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "breakage, message",
+    [
+        (lambda m: m.update(decision="sprt"), "decision"),
+        (lambda m: m.pop("cusum_k"), "cusum_k"),
+        (lambda m: m.update(cusum_k=float("nan")), "cusum_k"),
+        (lambda m: m.update(cusum_k=True), "cusum_k"),
+        (lambda m: m.update(cusum_k="2"), "cusum_k"),
+        (lambda m: m.pop("cusum_h"), "cusum_h"),
+        (lambda m: m.update(cusum_h=0.0), "cusum_h"),
+        (lambda m: m.update(cusum_h=-1.0), "cusum_h"),
+        (lambda m: m.update(cusum_h=float("inf")), "cusum_h"),
+    ],
+)
+def test_a_broken_decision_is_refused_naming_what_is_wrong(breakage, message):
+    model = _cusum_model(2.0, 6.0)
+    validate_model(model)
+    breakage(model)
+    with pytest.raises(ConfigError, match=message):
+        validate_model(model)
+    with pytest.raises(ConfigError, match=message):
+        LearnedTrigger(CFG, 0.01, model)
+
+
 # -- synthetic gait: quiet, rate independent, a stumble fires -------------------------------------------
 
 
@@ -269,22 +403,30 @@ def _first_fire(model: dict | None, rate: float, at: float, step: float, axis: i
 def test_the_same_decision_at_100_and_1000_hz_on_synthetic_gait():
     """Stumbles of the torso at three phases of the stride: the packaged model decides the same at 100
     and 1000 Hz, and fires within one grid sample at both rates.  It fires on every backward one
-    (0.5-0.6 m/s) within 0.3 s (0.18-0.20 s measured, the 12-sample persistence included).  A
+    (0.5-0.6 m/s) within 0.15 s (0.11-0.13 s measured with Page's test on the log-odds, session 8;
+    0.18-0.20 s with the 12-sample persistence before it: fails on the session-7 decision).  A
     torso-only *lateral* stumble, with the walker not following, is outside what it was fitted on (in
-    the simulated falls the walker is pushed along): the session-7 model (the sway features) fires on
-    five of the six, 0.17-0.27 s after the step and once 1.14 s after it, never before it (the
-    session-6 model fired on none); the agreement is the test's point."""
+    the simulated falls the walker is pushed along): the model fires on three of the six at both rates,
+    0.14-0.25 s after the step, never before it (the persistence rule: five, 0.17-0.27 s and once
+    1.14 s after the step; the session-6 model: none).  The one stumble decided differently by the rates
+    is that late one, 1.14 s after the step at 1000 Hz and not at 100 Hz (the gait has settled by then:
+    not a detection of the stumble): stated, so that any other difference fails."""
+    late_at_one_rate = {(1, 0.5, 8.6)}
     outcomes = []
     for axis, step in ((0, -0.5), (0, -0.6), (1, 0.5), (1, -0.5)):
         for at in (8.0, 8.3, 8.6):
             t100, t1000 = _first_fire(None, 100.0, at, step, axis), _first_fire(None, 1000.0, at, step, axis)
             outcomes.append((axis, step, at, t100, t1000))
-            if t100 is None or t1000 is None:
+            if (axis, step, at) in late_at_one_rate:
+                assert (t100 is None) != (t1000 is None), outcomes[-1]
+                assert (t100 or t1000 or 0.0) > at + 1.0, outcomes[-1]
+            elif t100 is None or t1000 is None:
                 assert t100 is None and t1000 is None, outcomes[-1]
             else:
                 assert abs(t100 - t1000) <= 0.01 + 1e-9 and at <= t100, outcomes[-1]
-                assert axis == 1 or t100 <= at + 0.3, outcomes[-1]
+                assert t100 <= at + (0.15 if axis == 0 else 0.3), outcomes[-1]
     assert all(o[3] is not None for o in outcomes if o[0] == 0), outcomes  # every backward stumble fires
+    assert sum(o[3] is not None and o[4] is not None for o in outcomes if o[0] == 1) >= 3, outcomes
 
 
 def _feature_rows(rate: float, stop_at_s: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -330,9 +472,13 @@ def test_the_sway_features_see_the_stride_stop_that_its_prediction_does_not():
 #: decides the same on 8 of those 9 (7, ``steady_right``, is still detected at 100 Hz only); these
 #: five are the test's.  The session-7 model (the sway features, the 0.5 s label) decides the same on
 #: four of them and detects 16, ``stop_forward``, at 1000 Hz only (0.42 s after the onset): a known
-#: disagreement, strict xfail (the test says so when it agrees again).
+#: disagreement, strict xfail (the test says so when it agrees again); still so with Page's test on the
+#: log-odds (session 8: at 1000 Hz only, 0.39 s).
 RATE_TRIALS = [0, 16, 20, 30, 34]
-_RATE_KNOWN = {16: "session-7 model: pfall_101_0017_stop_forward detected at 1000 Hz only (0.42 s), not at 100 Hz"}
+_RATE_KNOWN = {
+    16: "session-7 model: pfall_101_0017_stop_forward detected at 1000 Hz only (0.42 s; session 8's CUSUM "
+    "decision: 0.39 s), not at 100 Hz"
+}
 
 
 @pytest.mark.parametrize(
@@ -345,8 +491,9 @@ _RATE_KNOWN = {16: "session-7 model: pfall_101_0017_stop_forward detected at 100
 def test_the_same_decision_at_100_and_1000_hz_on_tuning_falls(index):
     """Issue 11: the same decision at 100 and 1000 Hz, closed loop with the learned trigger, on tuning
     falls (to one second after the onset): no false trigger, detected at both rates or at neither,
-    and when detected the trigger times within 0.15 s (measured with the session-7 model: 0, -, 0,
-    0.05, 0.01 s; 16 is detected at 1000 Hz only, see :data:`RATE_TRIALS`; with the session-6 model
+    and when detected the trigger times within 0.15 s (measured with the session-8 decision: 0.02, -,
+    0, 0.05, 0.01 s, latencies 0.23-0.45, 0.12, 0.13 s; the session-7 model with its persistence: 0, -,
+    0, 0.05, 0.01 s; 16 is detected at 1000 Hz only, see :data:`RATE_TRIALS`; with the session-6 model
     0, 0.12, 0.01, -, 0 s, 30 missed at both)."""
     from sim.evaluation.runner import run_population_trial
     from sim.subjects import generate_population
