@@ -375,10 +375,9 @@ def std_of(a: Array, work: Array) -> float:
     """``float(a.std())`` of a 1-D float array, through a buffer ``work`` of its length: the operations
     ``ndarray.std`` makes (numpy's ``_var``: the mean, the squared deviations, their sum over the
     count, the square root), without its wrapper and allocation (issue #13)."""
-    n = a.shape[0]
-    np.subtract(a, float(np.add.reduce(a)) / n, out=work)
+    np.subtract(a, mean_of(a), out=work)
     np.multiply(work, work, out=work)
-    return math.sqrt(float(np.add.reduce(work)) / n)
+    return math.sqrt(mean_of(work))
 
 
 class SplitWalk:
@@ -566,7 +565,7 @@ def _validate(model: dict[str, Any]) -> None:
     need(tuple(model.get("features", ())) == FEATURES, "features differ from walker_qp.learned.FEATURES")
     need(model.get("kind") in ("gbt", "logistic"), f"kind {model.get('kind')!r} is not gbt or logistic")
     need(model.get("compare", "float32") in ("float32", "float64"), "compare must be float32 or float64")
-    need(isinstance(model.get("threshold"), (int, float)) and math.isfinite(model["threshold"]), "threshold")
+    need(_number(model.get("threshold")), "threshold must be a finite number")
     need(isinstance(model.get("persist"), int) and model["persist"] >= 1, "persist must be an integer >= 1")
     decision = model.get("decision", "persist")
     need(decision in DECISIONS, f"decision {decision!r} is not one of {DECISIONS}")
