@@ -486,3 +486,68 @@ def test_np_dot_is_matmul_on_the_small_filters_products_bit_for_bit() -> None:
             x[...] = rng.normal(size=(rows, 2)) * rng.choice([1e-4, 1.0, 1e4])
             assert np.dot(x, ad.T, out=out).tobytes() == np.matmul(x, ad.T).tobytes()
             assert np.dot(ad, x[:2].T).tobytes() == np.matmul(ad, x[:2].T).tobytes()
+
+
+def _odometry_by_the_functions(odo: Odometry, w: list[float]) -> None:
+    """:meth:`Odometry.update4` as it was before it was written out (issue #13): the kinematics
+    functions it stands for, called one by one (the reference of the next test)."""
+    from walker_qp.estimation import MID_ANGLE_ITERATIONS
+    from walker_qp.kinematics import PACK3, baseline_turn, pivot_displacements
+
+    w0, w1, w2, w3 = w
+    if odo._ref_n < odo.reference_readings:
+        odo._reference(w0 - w1, w2 - w3)
+    last = odo._last
+    odo._last = [w0, w1, w2, w3]
+    if last is None:
+        return
+    d0, d1, d2, d3 = w0 - last[0], w1 - last[1], w2 - last[2], w3 - last[3]
+    fr = odo.frame
+    dx, dy, dpsi_ls = fr.forward(d0, d1, d2, d3)
+    t0, t1, t2, t3 = fr.inverse(dx, dy, dpsi_ls)
+    odo.residual = (d0 - t0, d1 - t1, d2 - t2, d3 - t3)
+    a1, a2 = fr.alphas_rad
+    bl, dinv = odo._baseline, odo._d_inv
+    h1, h2 = 0.5 * (d0 - d1) * dinv, 0.5 * (d2 - d3) * dinv
+    lx1, ly1, lx2, ly2 = pivot_displacements(d0, d1, d2, d3, odo._jw)
+    dpsi = baseline_turn(*fr.cs, lx1, ly1, lx2, ly2, bl)
+    for _ in range(MID_ANGLE_ITERATIONS):
+        m1, m2 = a1 + h1 - 0.5 * dpsi, a2 + h2 - 0.5 * dpsi
+        dpsi = baseline_turn(math.cos(m1), math.sin(m1), math.cos(m2), math.sin(m2), lx1, ly1, lx2, ly2, bl)
+    x, y, psi = odo.pose.tolist()
+    psi_mid = psi + 0.5 * dpsi
+    c, s = math.cos(psi_mid), math.sin(psi_mid)
+    PACK3(odo.pose, 0, x + (c * dx - s * dy), y + (s * dx + c * dy), psi + dpsi)
+    n1, n2 = odo.kin.caster_increments(a1, a2, d0, d1, d2, d3, dpsi)
+    if odo._shift is not None:
+        n1, n2 = n1 - odo._shift[0], n2 - odo._shift[1]
+        odo._shift = None
+    fr.set(n1, n2)
+
+
+def test_written_out_odometry_is_the_kinematics_functions_bit_for_bit() -> None:
+    """:meth:`Odometry.update4` writes :meth:`CasterFrame.forward` / ``inverse``,
+    :func:`pivot_displacements`, :func:`baseline_turn` and :meth:`Kinematics.caster_increments` out
+    (issue #13: the calls and their tuples were a fifth of the odometry stage); the pose, the
+    residual and the caster angles are the functions' bits, through the homing reference's window,
+    turns both ways, standing still (zero increments) and signed zeros in the readings."""
+    kin = Kinematics(GeometryConfig())
+    rng = np.random.default_rng(31)
+    for trial in range(6):
+        a0 = rng.uniform(-3.0, 3.0, 2)
+        odo = Odometry(kin, a0, reference_readings=20, reference_tolerance_m=0.01)
+        ref = Odometry(kin, a0, reference_readings=20, reference_tolerance_m=0.01)
+        n = 1500
+        turn = np.array([1.0, 1.0, -1.0, -1.0]) * (1e-3 if trial % 2 else -1e-3)  # the platform turns
+        speeds = rng.normal(0.0, 1.5e-3, (n, 4)) + rng.normal(0.0, 2e-3, 4) + turn
+        speeds[200:260] = 0.0  # standing still
+        w = speeds.cumsum(axis=0)
+        w[300] = -0.0 if trial % 2 else 0.0
+        for k in range(n):
+            reading = w[k].tolist()
+            odo.update4(*reading)
+            _odometry_by_the_functions(ref, reading)
+            assert odo.pose.tobytes() == ref.pose.tobytes(), f"trial {trial}, cycle {k}"
+            assert np.array(odo.residual).tobytes() == np.array(ref.residual).tobytes()
+            assert np.array(odo.frame.alphas_rad).tobytes() == np.array(ref.frame.alphas_rad).tobytes()
+        assert abs(odo.pose[2]) > 0.05 and odo.frame.alphas_rad != tuple(a0.tolist())  # it turned

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from walker_qp.config import EstimatorConfig, SensorConfig
-from walker_qp.kinematics import PACK3, CasterFrame, Kinematics, baseline_turn, pivot_displacements
+from walker_qp.kinematics import PACK3, CasterFrame, Kinematics
 
 if TYPE_CHECKING:  # filterpy is imported where a filterpy filter is built: its package pulls in
     # scipy.stats (about 0.4 s of the run's start-up) and the hot path never needs it
@@ -331,22 +331,45 @@ class KalmanBank(_AxisStates):
             g = self._steady
         i = 3 * o
         axes = self.axes
-        if axes == 3 or axes == 4:  # the pose and torso banks (3), the encoder bank (4): unrolled
-            y0, y1, y2 = z[0] - hx[o], z[1] - hx[o + 1], z[2] - hx[o + 2]  # innovation (eq 6.8)
+        # unrolled for the pose and torso banks (3 axes) and the encoder bank (4): the floats unpacked
+        # once (a slice and an unpack instead of an index expression per entry; the same operations)
+        if axes == 3:
+            x0, x1, x2, x3, x4, x5, x6, x7, x8 = xp[i : i + 9]
+            h0, h1, h2 = hx[o : o + 3]
+            z0, z1, z2 = z
+            g0, g1, g2, g3, g4, g5, g6, g7, g8 = g
+            y0, y1, y2 = z0 - h0, z1 - h1, z2 - h2  # innovation (eq 6.8)
             new = [
-                xp[i] + (y0 * g[0] + 0.0),
-                xp[i + 1] + (y0 * g[1] + 0.0),
-                xp[i + 2] + (y0 * g[2] + 0.0),
-                xp[i + 3] + (y1 * g[3] + 0.0),
-                xp[i + 4] + (y1 * g[4] + 0.0),
-                xp[i + 5] + (y1 * g[5] + 0.0),
-                xp[i + 6] + (y2 * g[6] + 0.0),
-                xp[i + 7] + (y2 * g[7] + 0.0),
-                xp[i + 8] + (y2 * g[8] + 0.0),
+                x0 + (y0 * g0 + 0.0),
+                x1 + (y0 * g1 + 0.0),
+                x2 + (y0 * g2 + 0.0),
+                x3 + (y1 * g3 + 0.0),
+                x4 + (y1 * g4 + 0.0),
+                x5 + (y1 * g5 + 0.0),
+                x6 + (y2 * g6 + 0.0),
+                x7 + (y2 * g7 + 0.0),
+                x8 + (y2 * g8 + 0.0),
             ]
-            if axes == 4:
-                y3 = z[3] - hx[o + 3]
-                new += (xp[i + 9] + (y3 * g[9] + 0.0), xp[i + 10] + (y3 * g[10] + 0.0), xp[i + 11] + (y3 * g[11] + 0.0))
+        elif axes == 4:
+            x0, x1, x2, x3, x4, x5, x6, x7, x8, x9, x10, x11 = xp[i : i + 12]
+            h0, h1, h2, h3 = hx[o : o + 4]
+            z0, z1, z2, z3 = z
+            g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11 = g
+            y0, y1, y2, y3 = z0 - h0, z1 - h1, z2 - h2, z3 - h3  # innovation (eq 6.8)
+            new = [
+                x0 + (y0 * g0 + 0.0),
+                x1 + (y0 * g1 + 0.0),
+                x2 + (y0 * g2 + 0.0),
+                x3 + (y1 * g3 + 0.0),
+                x4 + (y1 * g4 + 0.0),
+                x5 + (y1 * g5 + 0.0),
+                x6 + (y2 * g6 + 0.0),
+                x7 + (y2 * g7 + 0.0),
+                x8 + (y2 * g8 + 0.0),
+                x9 + (y3 * g9 + 0.0),
+                x10 + (y3 * g10 + 0.0),
+                x11 + (y3 * g11 + 0.0),
+            ]
         else:
             new = []
             for a in range(axes):
@@ -502,7 +525,10 @@ class Odometry:
         self.reference_readings = max(1, int(reference_readings))
         self.reference_tolerance_m = reference_tolerance_m
         self._jw, self._baseline = kin.jw_rows, kin.baseline_m
-        self._d_inv = 1.0 / kin.geometry.wheel_separation_d_m
+        self._d = kin.geometry.wheel_separation_d_m
+        self._d_inv = 1.0 / self._d
+        bx, by = self._baseline
+        self._bb = bx * bx + by * by  # |b|^2 of kinematics.baseline_turn's denominator
         self.pose = np.zeros(3)
         self.reset(alphas0_rad, pose0)
 
@@ -553,32 +579,57 @@ class Odometry:
         self._last = [w0, w1, w2, w3]
         if last is None:
             return self.pose
-        d0, d1, d2, d3 = w0 - last[0], w1 - last[1], w2 - last[2], w3 - last[3]
+        l0, l1, l2, l3 = last
+        d0, d1, d2, d3 = w0 - l0, w1 - l1, w2 - l2, w3 - l3
         fr = self.frame  # T at the caster angles of the interval's start
-        dx, dy, dpsi_ls = fr.forward(d0, d1, d2, d3)
-        t0, t1, t2, t3 = fr.inverse(dx, dy, dpsi_ls)
-        self.residual = (d0 - t0, d1 - t1, d2 - t2, d3 - t3)
+        # CasterFrame.forward, then CasterFrame.inverse of its twist (the residual), written out: the
+        # same operations in the same order, without the calls and their tuples (issue #13)
+        p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11 = fr.pinv_rows
+        dx = p0 * d0 + p1 * d1 + p2 * d2 + p3 * d3
+        dy = p4 * d0 + p5 * d1 + p6 * d2 + p7 * d3
+        dpsi_ls = p8 * d0 + p9 * d1 + p10 * d2 + p11 * d3
+        r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11 = fr.rows
+        self.residual = (
+            d0 - (r0 * dx + r1 * dy + r2 * dpsi_ls),
+            d1 - (r3 * dx + r4 * dy + r5 * dpsi_ls),
+            d2 - (r6 * dx + r7 * dy + r8 * dpsi_ls),
+            d3 - (r9 * dx + r10 * dy + r11 * dpsi_ls),
+        )
         a1, a2 = fr.alphas_rad
         # the yaw from the baseline's turn, not the least-squares Omega (kinematics.baseline_rotation):
         # the latter turns part of the along-baseline inconsistency into yaw, and a heading error then
         # grows through the caster angles in U-turns (issue 11: 125 deg on a validation session).
         # At the interval's mid caster angles: the start angles carry the last reading's error, which
         # this interval's increment carries with the opposite sign, and their product is a heading bias.
-        # (kinematics.baseline_rotation at three pairs of angles: the pivot displacements once, and at
-        # the start angles the frame's cos and sin, computed when it was set at them)
-        bl, dinv = self._baseline, self._d_inv
-        h1, h2 = 0.5 * (d0 - d1) * dinv, 0.5 * (d2 - d3) * dinv
-        lx1, ly1, lx2, ly2 = pivot_displacements(d0, d1, d2, d3, self._jw)
-        dpsi = baseline_turn(*fr.cs, lx1, ly1, lx2, ly2, bl)
+        # (kinematics.baseline_turn at three pairs of angles, written out: the pivot displacements
+        # (kinematics.pivot_displacements) once, and at the start angles the frame's cos and sin,
+        # computed when it was set at them; |b|^2 once at construction, the same number)
+        bx, by = self._baseline
+        bb = self._bb
+        dinv = self._d_inv
+        dd1, dd2 = d0 - d1, d2 - d3
+        h1, h2 = 0.5 * dd1 * dinv, 0.5 * dd2 * dinv
+        j00, j01, j10, j11 = self._jw
+        lx1, ly1, lx2, ly2 = j00 * d0 + j01 * d1, j10 * d0 + j11 * d1, j00 * d2 + j01 * d3, j10 * d2 + j11 * d3
+        c1, s1, c2, s2 = fr.cs
+        ddx = (c2 * lx2 - s2 * ly2) - (c1 * lx1 - s1 * ly1)
+        ddy = (s2 * lx2 + c2 * ly2) - (s1 * lx1 + c1 * ly1)
+        dpsi = (bx * ddy - by * ddx) / bb
         cos, sin = math.cos, math.sin
         for _ in range(MID_ANGLE_ITERATIONS):
             m1, m2 = a1 + h1 - 0.5 * dpsi, a2 + h2 - 0.5 * dpsi
-            dpsi = baseline_turn(cos(m1), sin(m1), cos(m2), sin(m2), lx1, ly1, lx2, ly2, bl)
-        x, y, psi = self.pose.tolist()
+            c1, s1, c2, s2 = cos(m1), sin(m1), cos(m2), sin(m2)
+            ddx = (c2 * lx2 - s2 * ly2) - (c1 * lx1 - s1 * ly1)
+            ddy = (s2 * lx2 + c2 * ly2) - (s1 * lx1 + c1 * ly1)
+            dpsi = (bx * ddy - by * ddx) / bb
+        pose = self.pose
+        x, y, psi = pose.tolist()
         psi_mid = psi + 0.5 * dpsi
-        c, s = math.cos(psi_mid), math.sin(psi_mid)
-        PACK3(self.pose, 0, x + (c * dx - s * dy), y + (s * dx + c * dy), psi + dpsi)
-        n1, n2 = self.kin.caster_increments(a1, a2, d0, d1, d2, d3, dpsi)
+        c, s = cos(psi_mid), sin(psi_mid)
+        PACK3(pose, 0, x + (c * dx - s * dy), y + (s * dx + c * dy), psi + dpsi)
+        # Kinematics.caster_increments (kinematics.caster_rate of each ASOC), written out
+        dsep = self._d
+        n1, n2 = a1 + (dd1 / dsep - dpsi), a2 + (dd2 / dsep - dpsi)
         if self._shift is not None:  # the homing reference moved (:meth:`_reference`)
             n1, n2 = n1 - self._shift[0], n2 - self._shift[1]
             self._shift = None
