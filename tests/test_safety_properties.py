@@ -123,9 +123,41 @@ def test_a_bad_solver_answer_never_leaves_the_filter(x, u_ref, a1, a2):
     res = sf.filter(u_ref, np.zeros(3), t, None)
     _assert_safe(res.command, t, sf)
     g, h = wheel_box(t, W_MAX)
-    if not np.all(np.isfinite(x[:3])) or np.max(g @ x[:3] - h) > CFG.limits.hard_row_tolerance * W_MAX:
+    with np.errstate(over="ignore", invalid="ignore"):  # a finite x near the float limit: G x overflows
+        outside = not np.all(np.isfinite(x[:3])) or np.max(g @ x[:3] - h) > CFG.limits.hard_row_tolerance * W_MAX
+    if outside:
         assert res.source == "fallback"
 
+
+
+def test_a_finite_answer_near_the_float_limit_is_rejected_without_a_warning() -> None:
+    """Finite solver answers and fallback targets near +-1.8e308 (what hypothesis draws): the guard's
+    ``G x`` and the rate-limited step's difference and hypot overflow.  That is a violation and a
+    (silent) part of the step's arithmetic, never a numpy ``RuntimeWarning``; the command is finite and
+    inside the wheel box, and the step is the same numbers as the arithmetic with the overflow allowed."""
+    import warnings
+
+    from walker_qp.safety_filter import rate_limited_step
+
+    t = KIN.wheel_matrix(np.array([0.3, -1.2]))
+    points = ([1e308, 1e308, 0.0, 0.0, 0.0], [-1.7e308, 1.7e308, 1e308, 1e308, -1e308], [1.5e308] * 5, [3e153] * 5)
+    step, lever = CFG.control.decel_mps2 * CFG.dt_s, CFG.geometry.asoc_distance_l_m
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for x in points:
+            sf = SafetyFilter(CFG, GarbageBackend(np.array(x)), secondary=None)
+            res = sf.filter(np.array([1.7e308, -1.7e308, 1e308]), np.array([0.2, 0.0, 0.1]), t, None)
+            assert res.source == "fallback" and res.reason.startswith("hard row violated")
+            _assert_safe(res.command, t, sf)
+        for target, prev in (([1.5e308, 1.5e308, 0.0], [0.0] * 3), ([1.7e308, 0.0, 0.0], [-1.7e308, 0.0, 0.0])):
+            got = rate_limited_step(np.array(prev), np.array(target), step, lever)
+            with np.errstate(over="ignore", invalid="ignore"):
+                d = np.array(target) - np.array(prev)
+                n = float(np.hypot(d[0], d[1]))
+                d[:2] *= step / n
+                d[2] = float(np.clip(d[2], -step / lever, step / lever))
+                want = np.array(prev) + d
+            assert got.tobytes() == want.tobytes()
 
 @settings(max_examples=500, deadline=None)
 @given(vec(3, st.floats(-1, 1)), st.floats(0.0, 1.0), vec(3, st.floats(-3, 3)), angle, angle, tunnels)

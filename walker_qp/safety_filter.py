@@ -121,6 +121,11 @@ class FilterResult:
     status: str = ""
 
 
+#: Below this magnitude (the point's Euclidean norm) the guard's products ``G x`` of a solver's point
+#: cannot overflow (``|G|`` entrywise at most the wheel matrix's, a few units, or 1 for a slip face):
+#: larger finite points take :func:`solvers.base.halfspace_violation`, which silences the overflow.
+_SMALL_POINT = 1e150
+
 #: Relative margin the ratio-test guard keeps inside every hard row, so that the support
 #: force and wheel speeds recomputed from the command by other code (other rounding) still
 #: hold: 1e-9 of the bound is ~1e-7 N on the slip rows, far above float rounding (~1e-14 N).
@@ -249,6 +254,10 @@ class HardRows:
         self.h = np.zeros(rows)
         self.h[:nw], self.h[nw : 2 * nw] = up[wheel_rows], -lo[wheel_rows]
         self._denom = np.maximum(1.0, np.abs(self.h))  # max(1, |h|): the violation's scale
+        # the wheel box's sides share one bound (+-w_max): its rows' largest violation is that of its
+        # largest product (see :meth:`violation`); None for a box whose sides differ
+        hw, dw = self.h[: 2 * nw].tolist(), self._denom[: 2 * nw].tolist()
+        self._wheel_hd = (hw[0], dw[0]) if hw[0] > 0.0 and hw == [hw[0]] * len(hw) and dw == [dw[0]] * len(dw) else None
         self._hm = self.h * (1.0 - margin)  # the guard's bound
         self._gx = np.zeros(rows)
         self._over = np.zeros(rows, dtype=bool)
@@ -273,6 +282,16 @@ class HardRows:
         self.k = k
         self._g, self._g3, self._h, self._d, self._hmk, self._gxk, self._overk = v
         self._refresh_rows()
+
+    @property
+    def g_k(self) -> Array:
+        """This cycle's ``G`` (a view: the rows in use)."""
+        return self._g
+
+    @property
+    def h_k(self) -> Array:
+        """This cycle's ``h`` (a view)."""
+        return self._h
 
     def _refresh_rows(self) -> None:
         """The rows' bounds and scales as floats (refreshed with the faces)."""
@@ -319,10 +338,22 @@ class HardRows:
         return self._g, self._h
 
     def violation(self, x: Array) -> float:
-        """:func:`solvers.base.halfspace_violation` of this cycle's rows at ``x`` (same number)."""
+        """:func:`solvers.base.halfspace_violation` of this cycle's rows at ``x`` (same number).
+
+        With the wheel box alone (the tunnel off) every row has the same bound ``h`` and scale ``d``:
+        ``v -> (v - h) / d`` rounds monotonically (``d > 0``), so the largest row's violation is that
+        of the largest product, ``(max_r g_r x - h) / d``, the same float (``h > 0``: no signed zero
+        to tell apart), and the rows' finiteness is their products' (``h``, ``d`` finite, ``d >= 1``).
+        """
         gx = self._gxk
         n = self._n
         np.dot(self._g, x if x.shape[0] == n else x[:n], out=gx)  # the same product (x[:n] is x then)
+        wheel = self._wheel_hd
+        if wheel is not None and self.k == self._base:
+            g = gx.tolist()
+            if math.isfinite(sum(g)):
+                return (max(g) - wheel[0]) / wheel[1]
+            return halfspace_violation(self._g, self._h, x)
         # (G x - h) / max(1, |h|) per row in floats (the two elementwise operations numpy made), and a
         # Python max of a few floats: exact, and a fraction of numpy's calls and reduction
         rows = list(map(operator.truediv, map(operator.sub, gx.tolist(), self._h_rows), self._d_rows))
@@ -587,6 +618,20 @@ def rate_limited_step(u_prev: Array, target: Array, step_mps: float, lever_m: fl
     """
     cand = target if np.all(np.isfinite(target)) else np.zeros(3)
     prev = u_prev if np.all(np.isfinite(u_prev)) else np.zeros(3)
+    if max(map(abs, cand.tolist())) < _SMALL_STEP and max(map(abs, prev.tolist())) < _SMALL_STEP:
+        return _rate_limited(prev, cand, step_mps, lever_m)
+    # a finite target or command near the float limit: the same arithmetic, whose overflow (the
+    # difference, its hypot) is then part of the answer, not a warning
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _rate_limited(prev, cand, step_mps, lever_m)
+
+
+#: Below this magnitude nothing in :func:`rate_limited_step` can overflow (``|d| < 2e300``).
+_SMALL_STEP = 1e300
+
+
+def _rate_limited(prev: Array, cand: Array, step_mps: float, lever_m: float) -> Array:
+    """The arithmetic of :func:`rate_limited_step` on finite ``prev`` and ``cand``."""
     d = cand - prev
     n = float(np.hypot(d[0], d[1]))
     if n > step_mps:
@@ -683,11 +728,17 @@ class SafetyFilter:
         if not sol.found:
             return sol, f"solver failed: {sol.status}"
         xs = self._x = sol.x.tolist()  # the point as floats: the accepted path reads it (filter)
-        if not all(map(math.isfinite, xs)):
+        # |x| < 1e150 (math.hypot does not overflow; NaN or inf fail the test): every entry finite, and
+        # G x cannot overflow (|G| <= max(|T|, 1) entrywise): one call in the usual case
+        small = math.hypot(*xs) < _SMALL_POINT
+        if not small and not all(map(math.isfinite, xs)):
             return sol, "non-finite solution"
         if spent > budget_s:
             return sol, f"deadline: {spent * 1e6:.0f} us > {budget_s * 1e6:.0f} us"
-        viol = self.builder.hard.violation(sol.x)  # = solvers.base.halfspace_violation on the hard rows
+        # = solvers.base.halfspace_violation on the hard rows; a finite point near the float limit through
+        # that function itself (the same number, its overflow silenced: a violation, not a warning)
+        hard = self.builder.hard
+        viol = hard.violation(sol.x) if small else halfspace_violation(hard.g_k, hard.h_k, sol.x)
         res.hard_violation = max(viol, 0.0)
         if not viol <= self.tol:  # NaN included
             return sol, f"hard row violated: {viol:.2e} > {self.tol:.0e}"
@@ -708,7 +759,8 @@ class SafetyFilter:
         problem = b.build(u_ref, u_prev, t, tunnel)
         t1 = time.perf_counter()
         self.last_problem = problem
-        res = FilterResult(command=_PENDING, source="qp", build_us=(t1 - t0) * 1e6, slack_n=_PENDING)
+        # positional, in the dataclass's field order (keywords cost a third more per call)
+        res = FilterResult(_PENDING, "qp", "", "", 0.0, (t1 - t0) * 1e6, 0, _PENDING)
         # once a cycle, into preallocated arrays: the judge's check and the guard read the same rows
         b.hard.update(problem)  # = problem.hard_halfspaces(), rows in another order
         sol, reason = self._judge(self.backend, problem, self.deadline_s, res)
@@ -741,9 +793,10 @@ class SafetyFilter:
             res.slack_n = np.zeros(2)
         else:
             assert sol is not None
-            xs = self._x  # sol.x as floats (_judge): the same numbers as np.array(sol.x[:3])
-            u_cmd = np.array(xs[:3])
-            res.slack_n = b.slack_n(xs[3:5])
+            x0, x1, x2, x3, x4 = self._x  # sol.x as floats (_judge): the same numbers as np.array(sol.x[:3])
+            u_cmd = np.array((x0, x1, x2))
+            c0, c1 = b._c
+            res.slack_n = np.array((c0 * x3, c1 * x4))  # = b.slack_n(sol.x[3:5])
         res.command, res.scale = b.hard.enforce(u_cmd)  # = enforce_hard_limits(u_cmd, t, w_max, problem)
         return res
 
