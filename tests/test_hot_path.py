@@ -138,7 +138,7 @@ def test_hot_path_calls_no_deepcopy_filterpy_or_linalg() -> None:
     # no inverse, solve or least squares (the SGC's np.linalg.norm of a 3-vector is issue #11's)
     assert not [n for n in names if "linalg" in n[0] and n[1] in ("inv", "solve", "lstsq", "pinv", "det")]
     # and T is built once per caster state: one CasterFrame.set that changes T per cycle
-    sets = [v[1] for (fn, _line, name), v in called.items() if name in ("wheel_rows", "wheel_rows_cs")]
+    sets = [v[1] for (fn, _line, name), v in called.items() if name in ("wheel_rows", "wheel_rows_cs", "wheel_rows_rigid")]
     assert sets and sum(sets) <= len(ms)
 
 

@@ -187,3 +187,30 @@ def test_baseline_rotation_is_the_rigid_yaw_and_ignores_the_along_baseline_incon
     d = np.concatenate([np.zeros(2), push])
     assert baseline_rotation(*al, *d, kin.jw_rows, kin.baseline_m) == pytest.approx(0.0, abs=1e-15)
     assert abs(kin.forward(d, al)[0][2]) > 5e-3  # least squares: 6e-3 rad of yaw from it
+
+
+@settings(max_examples=200, deadline=None)
+@given(geometries)
+def test_rigid_wheel_rows_are_the_general_products_bit_for_bit(geom: GeometryConfig) -> None:
+    """:func:`wheel_rows_rigid` (the caster frame's ``T``, issue #13) drops the products with the ones
+    and zeros of ``P``: the same bits as :func:`wheel_rows_cs` at any finite caster angle -- signed
+    zeros of the sine, angles at the float grid's points nearest to +-pi/2 (the smallest cosines),
+    huge and tiny angles -- and NaN where it is NaN."""
+    from walker_qp.kinematics import rigid_form, wheel_rows_cs, wheel_rows_rigid
+
+    kin = Kinematics(geom)
+    jw, pl = kin.jw_inv_rows, kin.platform_rows
+    assert rigid_form(jw, pl) and kin.frame()._rows_of is wheel_rows_rigid
+    rng = np.random.default_rng(int(geom.caster_offset_s_m * 1e6))
+    half = math.pi / 2
+    special = [0.0, -0.0, half, -half, math.nextafter(half, 0.0), math.nextafter(half, 4.0), 5e-324, 1e-300,
+               math.pi, 3 * half, 1e10, -1e22, 1e300]
+    angles_ = special + rng.uniform(-50.0, 50.0, 60).tolist()
+    for a1, a2 in zip(angles_, angles_[3:] + angles_[:3], strict=True):
+        cs = (math.cos(a1), math.sin(a1), math.cos(a2), math.sin(a2))
+        got, want = wheel_rows_rigid(*cs, jw, pl), wheel_rows_cs(*cs, jw, pl)
+        assert np.array(got).tobytes() == np.array(want).tobytes(), (a1, a2)
+    nan = (math.nan, math.nan, 1.0, 0.0)
+    assert np.array_equal(np.isnan(wheel_rows_rigid(*nan, jw, pl)), np.isnan(wheel_rows_cs(*nan, jw, pl)))
+    # a matrix not of P's form keeps the general products
+    assert not rigid_form(jw, (2.0, *pl[1:])) and not rigid_form((0.0, *jw[1:]), pl)

@@ -146,6 +146,50 @@ def wheel_rows_cs(
     )
 
 
+def wheel_rows_rigid(
+    c: float, s: float, c2: float, s2: float, jw_inv: tuple[float, ...], platform: tuple[float, ...]
+) -> tuple[float, ...]:
+    """:func:`wheel_rows_cs` for a ``platform`` of :func:`platform_to_asoc_matrix`'s form, the same bits.
+
+    Each pivot's two rows of ``P`` are ``[1, 0, -r_y]`` and ``[0, 1, r_x]``, so the first two entries
+    of each row of ``T`` are ``k * 1 + k' * 0`` and ``k * 0 + k' * 1``: ``k`` and ``k'`` themselves,
+    exactly, unless one is ``-0.0`` or not finite.  For the finite, nonzero ``J_w^{-1}`` entries
+    :func:`rigid_form` checks, ``k = j c - j' s`` is neither for any finite caster angle (``cos`` of
+    a double is never 0, and a nonzero product of these magnitudes is no zero either), and a NaN angle
+    gives NaN both ways.  Only the third entries are products (issue #13: 16 operations of 36).
+    """
+    j00, j01, j10, j11 = jw_inv
+    k00, k01, k10, k11 = j00 * c - j01 * s, j00 * s + j01 * c, j10 * c - j11 * s, j10 * s + j11 * c
+    m00, m01, m10, m11 = j00 * c2 - j01 * s2, j00 * s2 + j01 * c2, j10 * c2 - j11 * s2, j10 * s2 + j11 * c2
+    a1, b1, a2, b2 = platform[2], platform[5], platform[8], platform[11]
+    return (
+        k00,
+        k01,
+        k00 * a1 + k01 * b1,
+        k10,
+        k11,
+        k10 * a1 + k11 * b1,
+        m00,
+        m01,
+        m00 * a2 + m01 * b2,
+        m10,
+        m11,
+        m10 * a2 + m11 * b2,
+    )
+
+
+def rigid_form(jw_inv: tuple[float, ...], platform: tuple[float, ...]) -> bool:
+    """Whether :func:`wheel_rows_rigid` is :func:`wheel_rows_cs` for these matrices: ``platform`` of
+    :func:`platform_to_asoc_matrix`'s form (its ones and zeros), finite, and ``J_w^{-1}``'s entries
+    finite and of magnitude at least 1e-150 (no product with a cosine underflows to zero)."""
+    ones_zeros = tuple(platform[i] for i in (0, 1, 3, 4, 6, 7, 9, 10))
+    return (
+        ones_zeros == (1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0)
+        and all(math.isfinite(v) for v in platform)
+        and all(math.isfinite(j) and abs(j) >= 1e-150 for j in jw_inv)
+    )
+
+
 def left_inverse_rows(t: tuple[float, ...]) -> tuple[float, ...]:
     """The 12 entries of ``(T' T)^{-1} T'`` (row-major, 3 x 4): the least-squares forward map.
 
@@ -228,6 +272,8 @@ class CasterFrame:
 
     def __init__(self, kin: Kinematics) -> None:
         self.kin = kin
+        self._jw_inv, self._platform = kin.jw_inv_rows, kin.platform_rows
+        self._rows_of = wheel_rows_rigid if rigid_form(self._jw_inv, self._platform) else wheel_rows_cs
         self.t = np.zeros((4, 3))  # C-contiguous: written by PACK12
         self.alphas_rad = (math.nan, math.nan)
         #: ``cos``, ``sin`` of ``alpha_1``, then of ``alpha_2`` (the odometry's next interval starts here)
@@ -237,12 +283,14 @@ class CasterFrame:
 
     def set(self, alpha1_rad: float, alpha2_rad: float) -> CasterFrame:
         """Rebuild at these caster angles (no-op when they have not changed)."""
-        if (alpha1_rad, alpha2_rad) != self.alphas_rad:
-            self.alphas_rad = (alpha1_rad, alpha2_rad)
-            cs = self.cs = (math.cos(alpha1_rad), math.sin(alpha1_rad), math.cos(alpha2_rad), math.sin(alpha2_rad))
-            self.rows = wheel_rows_cs(*cs, self.kin.jw_inv_rows, self.kin.platform_rows)
-            self.pinv_rows = left_inverse_rows(self.rows)
-            PACK12(self.t, 0, *self.rows)
+        alphas = (alpha1_rad, alpha2_rad)
+        if alphas != self.alphas_rad:
+            self.alphas_rad = alphas
+            c1, s1, c2, s2 = math.cos(alpha1_rad), math.sin(alpha1_rad), math.cos(alpha2_rad), math.sin(alpha2_rad)
+            self.cs = (c1, s1, c2, s2)
+            rows = self.rows = self._rows_of(c1, s1, c2, s2, self._jw_inv, self._platform)  # = wheel_rows_cs
+            self.pinv_rows = left_inverse_rows(rows)
+            PACK12(self.t, 0, *rows)
         return self
 
     def inverse(self, vx: float, vy: float, wz: float) -> tuple[float, float, float, float]:
