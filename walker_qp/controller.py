@@ -39,6 +39,10 @@ from walker_qp.types import Command, Measurement
 
 Array = NDArray[np.float64]
 
+#: The stage clock (``time.perf_counter``, bound once: a module attribute lookup less per mark).
+_clock = time.perf_counter
+_F64 = np.dtype(np.float64)
+
 #: Fault name -> bit in :attr:`Command.fault_bits` (also in the DBC status frame).
 FAULT_BITS: dict[str, int] = {
     "force_invalid": 1 << 0,
@@ -286,7 +290,9 @@ class Controller:
     def _validate(self, meas: Measurement) -> tuple[list[float], list[float] | None, list[str]]:
         """The wrench (zeros if invalid) and the wheel positions (None if invalid) as floats, and the faults."""
         faults = list(meas.faults)
-        wrench = np.asarray(meas.wrench_base, dtype=float)
+        wrench = meas.wrench_base
+        if type(wrench) is not np.ndarray or wrench.dtype is not _F64:  # a float64 array is used as it is
+            wrench = np.asarray(wrench, dtype=float)
         lim = self._max_force_n
         ok = wrench.shape == (3,)
         if ok:
@@ -296,7 +302,9 @@ class Controller:
         if not ok:
             faults.append("force_invalid")
             w = [0.0, 0.0, 0.0]  # no push: the admittance decays on its own damping
-        wheels = np.asarray(meas.wheel_positions_m, dtype=float)
+        wheels = meas.wheel_positions_m
+        if type(wheels) is not np.ndarray or wheels.dtype is not _F64:
+            wheels = np.asarray(wheels, dtype=float)
         ok = wheels.shape == (4,)
         pos: list[float] | None = None
         if ok:
@@ -368,7 +376,7 @@ class Controller:
     # -- the cycle -------------------------------------------------------------------
     def step(self, meas: Measurement) -> Command:
         """One control cycle.  Never raises on bad input: it degrades and counts."""
-        t_start = time.perf_counter()
+        t_start = _clock()
         try:
             return self._step(meas, t_start)
         except Exception as e:  # last line of defence: a bug must still stop the walker safely
@@ -400,7 +408,7 @@ class Controller:
             "faults": faults,
             "stop": True,
             "u_cmd": u.tolist(),
-            "step_us": (time.perf_counter() - t_start) * 1e6,
+            "step_us": (_clock() - t_start) * 1e6,
             "state": self.fall.state.value,
         }
         return Command(t_s, t @ u, u, self.fall.state.value, False, bits, True)
@@ -430,7 +438,7 @@ class Controller:
             self._count(f)
         if faults:
             self.log.warning("faults", "cycle t=%.3f faults: %s", meas.t_s, ",".join(faults))
-        marks[1] = time.perf_counter()
+        marks[1] = _clock()
         odo = self.odometry
         if self._predict is not None:
             self._predict()
@@ -442,7 +450,7 @@ class Controller:
         if faults and any(f in STOP_FAULTS for f in faults):
             self._stale_estimates = True
             return self._safe_stop(meas.t_s, faults, t_start)
-        marks[2] = time.perf_counter()
+        marks[2] = _clock()
         restart = self._stale_estimates
         if restart:
             # the filters missed the cycles of a fault stop (through an encoder outage the pose was
@@ -470,7 +478,7 @@ class Controller:
             self.torso.reset(z)
         tf = self.torso.correct(zt)
         tor_t = [tf[0::3], tf[1::3], tf[2::3]]
-        marks[3] = time.perf_counter()
+        marks[3] = _clock()
         views = self._views
         if views is None:
             est, torso = self.estimator.state, self.torso.state
@@ -515,7 +523,7 @@ class Controller:
                 self.trigger.reset()
         if event == "trigger":
             self.stats.triggers += 1
-        marks[4] = time.perf_counter()
+        marks[4] = _clock()
 
         # admittance reference and the support law
         u_ref = self.admittance.reference((up0, up1, up2), wrench)
@@ -528,9 +536,9 @@ class Controller:
         elif self._zone or self.fall.tunnel_on:
             tunnel = self._tunnel_inputs(pos.copy(), np.array(vel_cmd_world), np.array(force_world), heading)
         t = odo.frame.t  # T at the caster angles now, built once by the odometry
-        marks[5] = time.perf_counter()
+        marks[5] = _clock()
         res = self.filter.filter(u_ref, self.u_prev, t, tunnel)
-        marks[6] = time.perf_counter()
+        marks[6] = _clock()
         if res.source == "secondary":  # counted by reason in self.filter.stats
             self.log.warning("secondary", "QP primary rejected (%s); second solver's command used", res.reason)
         if res.source == "fallback":
@@ -541,12 +549,19 @@ class Controller:
             self.log.warning("fallback", "QP rejected (%s); fallback command used", res.reason)
         u = res.command
         u_list = u.tolist()
-        wheels_cmd = clamp_wheels(odo.frame.inverse(*u_list), self._w_max)
+        w0, w1, w2, w3 = odo.frame.inverse(*u_list)
+        wm = self._w_max  # clamp_wheels, written out
+        wheels_cmd = [
+            wm if w0 > wm else (-wm if w0 < -wm else w0),
+            wm if w1 > wm else (-wm if w1 < -wm else w1),
+            wm if w2 > wm else (-wm if w2 < -wm else w2),
+            wm if w3 > wm else (-wm if w3 < -wm else w3),
+        ]
         self.u_prev = u
         self.stats.cycles += 1
         bits = sum(FAULT_BITS.get(f, 0) for f in faults) if faults else 0
         state_name = STATE_NAMES[state]
-        marks[7] = time.perf_counter()
+        marks[7] = _clock()
         self.record = {
             "t_s": meas.t_s,
             "wheel_positions_m": wheels if wheels is not None else list(map(float, meas.wheel_positions_m)),
@@ -571,7 +586,7 @@ class Controller:
             "anchor": self.fall.anchor_m.tolist() if tunnel is not None else None,
             "u_ref": u_ref.tolist(),
             "u_cmd": u_list,
-            "wheel_cmd_mps": wheels_cmd,  # clamp_wheels' own list (the command holds an array copy)
+            "wheel_cmd_mps": wheels_cmd,  # the clamp's own list (the command holds an array copy)
             "qp_source": res.source,
             "qp_reason": res.reason,
             "qp_secondary_reason": res.secondary_reason,  # the second solver's rejection (replay honours it)
@@ -585,7 +600,7 @@ class Controller:
             "support_force_n": self._support_force(tunnel, u_list) if tunnel is not None else [0.0, 0.0],
             "stop": False,
         }
-        t_end = marks[8] = time.perf_counter()
+        t_end = marks[8] = _clock()
         self.record["step_us"] = (t_end - t_start) * 1e6
         return Command(meas.t_s, np.array(wheels_cmd), u, state_name, event == "trigger", bits, False)
 
