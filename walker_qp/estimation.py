@@ -266,8 +266,10 @@ class KalmanBank(_AxisStates):
         self._xp = np.zeros((axes, 3))
         self._hx = np.zeros((axes, axes))  # xp @ H': its diagonal is H_a x_a per axis
         self._hx_diag = self._hx.reshape(-1)[:: axes + 1]
-        # the gains as floats: row k holds K_k of every axis, flat (converted one row per cycle)
-        self._gain_rows = table.reshape(n, axes * 3)
+        # the gains as floats, converted once: K_k of every axis at [k w, (k + 1) w), w = 3 axes (a row
+        # of numpy's made into floats each cycle cost a view and a conversion; issue #13)
+        self._width = axes * 3
+        self._gain_flat: list[float] = table.reshape(-1).tolist()
         self._steady = tuple(self.steady_gain.ravel().tolist())
         self._xp_flat = self._xp.reshape(-1)  # a view (re-made by a SharedPrediction)
         # writes the state's floats into :attr:`state` as they are (a C-contiguous block of rows)
@@ -325,7 +327,9 @@ class KalmanBank(_AxisStates):
             xp, hx, o = self._xp_flat.tolist(), self._hx_diag.tolist(), 0
         k = self.k
         if k < self.schedule_steps:
-            g: Sequence[float] = self._gain_rows[k].tolist()
+            w = self._width
+            j = k * w
+            g: Sequence[float] = self._gain_flat[j : j + w]
             self.k = k + 1
         else:
             g = self._steady
