@@ -63,6 +63,15 @@ def run(rate_hz: float, cycles: int, cvxpy_every: int, reference: bool = True) -
     be = InMemoryBackend(cfg, sc)
     meas = be.reset()
     step_us, qp_us, ref_us, sampled = [], [], [], []
+    # which cycles take the stride comb's point sample (the learned trigger's feature row): the first of
+    # each comb_grid_s interval, by the comb's own rule (stride_comb.StrideComb: floor(t / grid + 1e-9))
+    grid_s, grid_cycle, last_bin = cfg.trigger.comb_grid_s, [], None
+    gc_runs = [0]
+
+    def count_collections(phase: str, info: dict[str, Any]) -> None:
+        gc_runs[0] += phase == "start"
+
+    gc.callbacks.append(count_collections)
     stages: dict[str, list[float]] = {s: [] for s in STAGES}
     max_du = 0.0
     gc.disable()
@@ -75,6 +84,9 @@ def run(rate_hz: float, cycles: int, cvxpy_every: int, reference: bool = True) -
                 cmd, dt = timed_step(ctl, meas)
                 ref_cmd, dt_ref = timed_step(ref, meas) if ref is not None else (None, 0.0)
             step_us.append(dt)
+            b = math.floor(float(meas.t_s) / grid_s + 1e-9)
+            grid_cycle.append(b != last_bin)
+            last_bin = b
             rec = ctl.record
             qp_us.append(rec.get("qp_build_us", 0.0) + rec.get("qp_solve_us", 0.0))
             if not rec.get("stop", False):
@@ -90,6 +102,7 @@ def run(rate_hz: float, cycles: int, cvxpy_every: int, reference: bool = True) -
                 gc.collect(0)
     finally:
         gc.enable()
+        gc.callbacks.remove(count_collections)
     cvx = solvers.get_backend("cvxpy")
     cvx_us = []
     for _k, pr in sampled:
@@ -104,6 +117,13 @@ def run(rate_hz: float, cycles: int, cvxpy_every: int, reference: bool = True) -
         "solver": ctl.solver.name,
         "loadavg": os.getloadavg(),
         "step": stats(step_us),
+        # the tail's origin: the grid-sample cycles (one in comb_grid_s / dt) against the others
+        "step_grid_cycles": stats([v for v, g in zip(step_us, grid_cycle, strict=True) if g]),
+        "step_other_cycles": stats([v for v, g in zip(step_us, grid_cycle, strict=True) if not g]),
+        # collector runs inside the measured loop: the loop's own policy (walker_qp.loop.run_loop: none
+        # inside the loop, a generation-0 collection every 1000 cycles) -- counted, not assumed
+        "gc_collections": gc_runs[0],
+        "comb_grid_s": grid_s,
         "qp_step": stats(qp_us),
         "step_over_qp_median_ratio": float(np.median(step_us) / np.median(qp_us)),
         "stages_median_us": {name: float(np.median(v)) for name, v in stages.items()},
@@ -300,6 +320,12 @@ def main(argv: list[str] | None = None) -> int:
         "  per-stage medians [us]: "
         + ", ".join(f"{k} {v:.1f}" for k, v in st.items())
         + f"  (sum {sum(st.values()):.1f})"
+    )
+    g, o = r["step_grid_cycles"], r["step_other_cycles"]
+    print(
+        f"  the tail: grid-sample cycles (the trigger's point sample, one in {round(r['comb_grid_s'] * r['rate_hz'])}) median "
+        f"{g['median_us']:.1f} / p99 {g['p99_us']:.1f} us, the other cycles median {o['median_us']:.1f} / p99 "
+        f"{o['p99_us']:.1f} us; collector runs during the loop: {r['gc_collections']} (between steps, none inside one)"
     )
     print(f"  steps longer than the period: {r['steps_over_period']}; targets: {r['targets']}")
     if "guard" in r:
