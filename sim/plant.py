@@ -13,7 +13,15 @@ from numpy.typing import NDArray
 from scipy.linalg import expm
 
 from walker_qp.config import PlantConfig, SensorConfig
-from walker_qp.kinematics import Kinematics, caster_rate, left_inverse_rows, wheel_rows, wheel_rows_cs
+from walker_qp.kinematics import (
+    Kinematics,
+    caster_rate,
+    left_inverse_rows,
+    rigid_form,
+    wheel_rows,
+    wheel_rows_cs,
+    wheel_rows_rigid,
+)
 
 Array = NDArray[np.float64]
 
@@ -70,6 +78,8 @@ class WalkerPlant:
 
     def __init__(self, kin: Kinematics, plant: PlantConfig, dt_s: float, alphas0_rad: Array | None = None) -> None:
         self.kin = kin
+        # T's rows as the controller's CasterFrame makes them (the same bits as wheel_rows_cs, fewer products)
+        self._rows_of = wheel_rows_rigid if rigid_form(kin.jw_inv_rows, kin.platform_rows) else wheel_rows_cs
         self.plant_cfg = plant
         self.retime(dt_s)
         self.reset(alphas0_rad)
@@ -220,6 +230,7 @@ class WalkerPlant:
         d = kin.geometry.wheel_separation_d_m
         jw, pl = kin.jw_inv_rows, kin.platform_rows
         cos, sin = math.cos, math.sin
+        rows_of = self._rows_of  # = wheel_rows_cs
         add = trajectory.append if trajectory is not None else None
         u0 = u1 = u2 = 0.0
         r_start = r
@@ -249,7 +260,7 @@ class WalkerPlant:
             e2 = r[6] * tx + r[7] * ty + r[8] * tz
             e3 = r[9] * tx + r[10] * ty + r[11] * tz
             m1, m2 = a1 + h * caster_rate(e0, e1, d, tz), a2 + h * caster_rate(e2, e3, d, tz)
-            m = wheel_rows_cs(cos(m1), sin(m1), cos(m2), sin(m2), jw, pl)  # = wheel_rows(m1, m2, jw, pl)
+            m = rows_of(cos(m1), sin(m1), cos(m2), sin(m2), jw, pl)  # = wheel_rows(m1, m2, jw, pl)
             dw0 = (m[0] * tx + m[1] * ty + m[2] * tz) * dt
             dw1 = (m[3] * tx + m[4] * ty + m[5] * tz) * dt
             dw2 = (m[6] * tx + m[7] * ty + m[8] * tz) * dt
@@ -258,7 +269,7 @@ class WalkerPlant:
             n1, n2 = a1 + caster_rate(dw0, dw1, d, dpsi), a2 + caster_rate(dw2, dw3, d, dpsi)
             if n1 != a1 or n2 != a2:  # T(alpha) and its left inverse once per caster state
                 a1, a2 = n1, n2
-                r = wheel_rows_cs(cos(a1), sin(a1), cos(a2), sin(a2), jw, pl)
+                r = rows_of(cos(a1), sin(a1), cos(a2), sin(a2), jw, pl)
                 q = left_inverse_rows(r)
             p0, p1, p2, p3 = p0 + dw0, p1 + dw1, p2 + dw2, p3 + dw3
             if add is not None:
