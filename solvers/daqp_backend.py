@@ -49,7 +49,8 @@ def finite_point(x: Any) -> bool:
     """
     if all(map(_SMALL.__gt__, map(abs, x.tolist()))):  # NaN compares False: the general check
         return True
-    return math.isfinite(x @ x)
+    with np.errstate(over="ignore", invalid="ignore"):  # a huge finite entry: the overflow is the answer
+        return math.isfinite(x @ x)
 
 
 class DAQPBackend(Backend):
