@@ -266,10 +266,12 @@ class KalmanBank(_AxisStates):
         self._xp = np.zeros((axes, 3))
         self._hx = np.zeros((axes, axes))  # xp @ H': its diagonal is H_a x_a per axis
         self._hx_diag = self._hx.reshape(-1)[:: axes + 1]
-        # the gains as floats, converted once: K_k of every axis at [k w, (k + 1) w), w = 3 axes (a row
-        # of numpy's made into floats each cycle cost a view and a conversion; issue #13)
-        self._width = axes * 3
-        self._gain_flat: list[float] = table.reshape(-1).tolist()
+        # row k of the gains (K_k of every axis, flat) read as floats straight from the table's buffer, one
+        # struct call at byte k * 8 w (a row view and its tolist cost twice that; a list of the schedule's
+        # floats made once read cold objects scattered over megabytes each cycle; issue #13)
+        self._row_bytes = 8 * axes * 3
+        self._gain_row: Callable[..., tuple[float, ...]] = struct.Struct(f"{3 * axes}d").unpack_from
+        self._gain_buf = table.reshape(-1)  # C-contiguous (np.empty), a view of :attr:`gains`
         self._steady = tuple(self.steady_gain.ravel().tolist())
         self._xp_flat = self._xp.reshape(-1)  # a view (re-made by a SharedPrediction)
         # writes the state's floats into :attr:`state` as they are (a C-contiguous block of rows)
@@ -327,9 +329,7 @@ class KalmanBank(_AxisStates):
             xp, hx, o = self._xp_flat.tolist(), self._hx_diag.tolist(), 0
         k = self.k
         if k < self.schedule_steps:
-            w = self._width
-            j = k * w
-            g: Sequence[float] = self._gain_flat[j : j + w]
+            g: Sequence[float] = self._gain_row(self._gain_buf, k * self._row_bytes)
             self.k = k + 1
         else:
             g = self._steady
