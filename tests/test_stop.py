@@ -122,7 +122,8 @@ def test_a_stop_from_just_outside_the_box_finds_the_command_within_both_bounds_w
     t1 = KIN.wheel_matrix(np.array([a1, a2]))
     p = np.array(d, dtype=float) * np.array([1.0, 1.0, 1.0 / L])
     n = float(np.max(np.abs(t1 @ p)))
-    p = p * ((1.0 + over) * W / n) if n > 0 else np.zeros(3)
+    # a direction of subnormal size would scale by inf (inf * 0 = NaN): taken as rest
+    p = p * ((1.0 + over) * W / n) if n > 1e-300 else np.zeros(3)
     check_stop(p, t1, decel / rate_hz)
 
 
