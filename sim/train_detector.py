@@ -250,15 +250,33 @@ def mirror(x: np.ndarray) -> np.ndarray:
     return m
 
 
+def side_step_mask(sc: Scenario, t: np.ndarray) -> np.ndarray:
+    """Per time ``t`` [s]: the scenario's path is side stepping then, a ``side_step`` segment or a ``stop``
+    next to one (the pauses of a side-step series; the patient follows the segments in time)."""
+    kinds = [g.kind for g in sc.segments]
+    side = [
+        k == "side_step" or (k == "stop" and "side_step" in kinds[max(0, i - 1) : i + 2]) for i, k in enumerate(kinds)
+    ]
+    ends = np.cumsum([g.duration_s for g in sc.segments])
+    i = np.searchsorted(ends, t, side="right")
+    out: np.ndarray = np.concatenate([side, [False]])[i]
+    return out
+
+
 def training_set(
-    recs: list[dict[str, Any]], reps: list[Replay], label_s: float, neg_every: int, forward_weight: float = 1.0
+    recs: list[dict[str, Any]],
+    reps: list[Replay],
+    label_s: float,
+    neg_every: int,
+    forward_weight: float = 1.0,
+    neg_weights: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows, labels and weights: every fall sample, every ``neg_every``-th walking sample (weight
-    ``neg_every``), each also mirrored; a forward fall's samples weigh ``forward_weight`` times a
-    sample of another direction's (the weakest class, issue 11), the falls together a tenth of the
-    walking's total weight."""
+    ``neg_every``, times ``neg_weights`` of its recording's sample when given), each also mirrored; a
+    forward fall's samples weigh ``forward_weight`` times a sample of another direction's (the weakest
+    class, issue 11), the falls together a tenth of the walking's total weight."""
     xs, ys, ws = [], [], []
-    for r, rep in zip(recs, reps, strict=True):
+    for j, (r, rep) in enumerate(zip(recs, reps, strict=True)):
         y = labels(r, rep, label_s)
         pos = np.flatnonzero(y == 1)
         neg = np.flatnonzero(y == 0)[::neg_every]
@@ -266,7 +284,7 @@ def training_set(
         ys += [np.ones(pos.size), np.zeros(neg.size)]
         ws += [
             np.full(pos.size, forward_weight if r["direction"] == "forward" else 1.0),
-            np.full(neg.size, float(neg_every)),
+            float(neg_every) * (np.ones(neg.size) if neg_weights is None else neg_weights[j][neg]),
         ]
     x, y, w = np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
     x, y, w = np.concatenate([x, mirror(x)]), np.concatenate([y, y]), np.concatenate([w, w])
@@ -622,6 +640,13 @@ def main(argv: list[str] | None = None) -> int:
         default=1.0,
         help="weight of a forward fall's samples against another direction's",
     )
+    p.add_argument(
+        "--side-step-weight",
+        type=float,
+        default=1.0,
+        help="weight of a walking sample while the path side-steps (a side_step segment or a stop next to one)",
+    )
+    p.add_argument("--oof-out", type=Path, default=None, help="write the out-of-fold scores here (.npz)")
     p.add_argument("--model", choices=("gbt", "logistic"), default="gbt")
     p.add_argument("--trees", type=int, default=200, help="boosting iterations (one tree each)")
     p.add_argument("--depth", type=int, default=4, help="largest tree depth")
@@ -661,6 +686,27 @@ def main(argv: list[str] | None = None) -> int:
     reps = {
         g: cached_replays(recs[g], args.jobs, args.cache, (g[0], args.population, nofall[g[1]], g[1])) for g in groups
     }
+    neg_w: dict[Group, list[np.ndarray] | None] = {g: None for g in groups}
+    if args.side_step_weight != 1.0:
+        from sim.subjects import generate_population
+
+        scen: dict[str, Scenario] = {}
+        for s in args.seeds:
+            f_sc, n_sc = generate_population(args.population, s, max(nofall.values()))
+            scen.update({sc.name: sc for sc in f_sc + n_sc})
+        neg_w = {
+            g: [
+                np.where(side_step_mask(scen[r["name"]], rep.t), args.side_step_weight, 1.0)
+                for r, rep in zip(recs[g], reps[g], strict=True)
+            ]
+            for g in groups
+        }
+
+    def weights(keep: list[Group]) -> list[np.ndarray] | None:
+        if args.side_step_weight == 1.0:
+            return None
+        return [w for g in keep for w in neg_w[g] or []]
+
     params = {
         "n_estimators": args.trees,
         "max_depth": args.depth,
@@ -679,6 +725,7 @@ def main(argv: list[str] | None = None) -> int:
             args.label_s,
             args.neg_every,
             args.forward_weight,
+            weights(rest),
         )
         ens = TreeEnsemble(_with_decision(fit_model(x, y, w, args.model, params), 0.0, 1))
         for g in groups:
@@ -712,7 +759,10 @@ def main(argv: list[str] | None = None) -> int:
             continue
         shown = {k: round(v, 4) if isinstance(v, float) else v for k, v in b_dec.items() if k != "decision"}
         tradeoff.append({"budget_per_hour": budget, **shown, **b_fig})
-    x, y, w = training_set(all_recs, all_reps, args.label_s, args.neg_every, args.forward_weight)
+    if args.oof_out is not None:
+        arrays: dict[str, Any] = {f"{g[0]}_{g[1]:g}_{i}": c for g in groups for i, c in enumerate(oof[g])}
+        np.savez(args.oof_out, **arrays)
+    x, y, w = training_set(all_recs, all_reps, args.label_s, args.neg_every, args.forward_weight, weights(groups))
     model = fit_model(x, y, w, args.model, params)
     final = TreeEnsemble(_with_decision(model, th, persist))
     in_sample = figures(all_recs, all_reps, [final.scores(r.x) for r in all_reps], dec)
@@ -747,6 +797,7 @@ def main(argv: list[str] | None = None) -> int:
             "and every no-fall session; judged grid samples only; mirrored left-right",
             "neg_every": args.neg_every,
             "forward_weight": args.forward_weight,
+            "side_step_weight": args.side_step_weight,
             "params": {k: v for k, v in params.items() if (k == "C") == (args.model == "logistic")},
             "decision": f"chosen on leave-one-seed-out scores (every rate of a seed held out together) for <= "
             f"{args.budget_per_hour} false triggers per hour of tuning walking (all rates pooled); {how}",

@@ -210,6 +210,35 @@ def test_labels_mark_the_fall_window_and_the_walking_before_it():
     assert (y[rep_t >= 1.0] == 0).all()
 
 
+def test_side_step_weights_mark_the_side_steps_and_their_pauses():
+    """``--side-step-weight`` (session 9): a walking sample weighs more while the path side-steps (a
+    ``side_step`` segment or a ``stop`` next to one), nowhere else; the falls keep a tenth of the
+    walking's total weight."""
+    from sim.scenario import Segment
+    from sim.train_detector import Replay, side_step_mask, training_set
+
+    seg = (
+        Segment("straight", 2.0, 0.5),
+        Segment("stop", 1.0),
+        Segment("side_step", 2.0, lateral_speed_mps=0.1),
+        Segment("stop", 1.0),
+        Segment("straight", 2.0, 0.5),
+        Segment("stop", 1.0),
+    )
+    sc = Scenario("side", shipped("nofall_slalom_S1").subject, seg)
+    t = np.arange(0.0, 10.0, 0.01)
+    mask = side_step_mask(sc, t)
+    assert not mask[t < 2.0].any() and mask[(t >= 2.0) & (t < 6.0)].all()
+    assert not mask[(t >= 6.0) & (t < 8.0)].any() and not mask[t >= 8.0].any()  # a stop next to walking only
+    rep = Replay(t, np.arange(t.size * len(FEATURES), dtype=float).reshape(t.size, -1), t >= 1.0, t < 9.0)
+    rec = {"onset": math.nan, "fell_at": math.nan, "direction": ""}
+    fall = {"onset": 8.0, "fell_at": math.nan, "direction": "left"}
+    _, y, w = training_set([rec, fall], [rep, rep], 0.5, 10, neg_weights=[np.where(mask, 3.0, 1.0)] * 2)
+    _, y1, w1 = training_set([rec, fall], [rep, rep], 0.5, 10)
+    assert np.array_equal(y, y1)
+    assert sorted(set(np.round(w[y == 0] / w1[y == 0], 12))) == [1.0, 3.0]
+    assert math.isclose(w[y == 1].sum(), 0.1 * w[y == 0].sum())
+
 def test_mirror_is_the_features_of_the_mirrored_scene():
     """The training's left-right augmentation: the features of a gait mirrored left-right (y and the
     heading negated, a turn to the other side) are :func:`mirror` of the features of the gait."""
