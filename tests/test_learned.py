@@ -239,6 +239,7 @@ def test_side_step_weights_mark_the_side_steps_and_their_pauses():
     assert sorted(set(np.round(w[y == 0] / w1[y == 0], 12))) == [1.0, 3.0]
     assert math.isclose(w[y == 1].sum(), 0.1 * w[y == 0].sum())
 
+
 def test_mirror_is_the_features_of_the_mirrored_scene():
     """The training's left-right augmentation: the features of a gait mirrored left-right (y and the
     heading negated, a turn to the other side) are :func:`mirror` of the features of the gait."""
