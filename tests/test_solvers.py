@@ -262,6 +262,8 @@ class FakeBackend(Backend):
             sol.x = np.full(problem.n, np.nan)
         elif self.mode == "raise":
             raise RuntimeError("fake crash")
+        elif self.mode == "short":  # a point without the slack entries
+            sol.x = sol.x[:3].copy()
         return sol
 
 
@@ -270,7 +272,7 @@ class FakeBackend(Backend):
 RELAXED = merge(CFG, {"qp": {"solve_deadline_us": 1e5, "secondary": "none"}})
 
 REASONS = {"slow": "deadline", "bad_point": "hard row violated", "fail": "solver failed",
-           "nan": "non-finite solution", "raise": "solver exception"}
+           "nan": "non-finite solution", "raise": "solver exception", "short": "solution of wrong size"}
 
 
 @pytest.mark.parametrize("mode", sorted(REASONS))

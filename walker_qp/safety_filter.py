@@ -728,6 +728,8 @@ class SafetyFilter:
         if not sol.found:
             return sol, f"solver failed: {sol.status}"
         xs = self._x = sol.x.tolist()  # the point as floats: the accepted path reads it (filter)
+        if len(xs) != problem.n:  # a backend's bug, named here rather than met as an unpacking error
+            return sol, f"solution of wrong size: {len(xs)} entries, expected {problem.n}"
         # |x| < 1e150 (math.hypot does not overflow; NaN or inf fail the test): every entry finite, and
         # G x cannot overflow (|G| <= max(|T|, 1) entrywise): one call in the usual case
         small = math.hypot(*xs) < _SMALL_POINT
