@@ -28,7 +28,7 @@ import sys
 from typing import Any
 
 WORKER = r"""
-import gc, json, sys, time
+import gc, json, math, sys, time
 import numpy as np
 sys.path.insert(0, BENCH_DIR)
 from sim.backend import InMemoryBackend
@@ -45,6 +45,7 @@ def fresh():
     state["be"] = InMemoryBackend(cfg, sc)
     state["meas"] = state["be"].reset()
     state["k"] = 0
+    state["bin"] = None
 
 fresh()
 limit = round(sc.total_duration_s / cfg.dt_s)
@@ -52,12 +53,16 @@ for line in sys.stdin:
     cmd, n = line.split()
     n = int(n)
     if cmd == "cycles":
-        out = {"step": [], "qp": [], "stages": {s: [] for s in STAGES}, "u": []}
+        out = {"step": [], "qp": [], "stages": {s: [] for s in STAGES}, "u": [], "grid": []}
         gc.disable()
         for _ in range(n):
             if state["k"] >= limit:
                 fresh()
             ctl, be = state["ctl"], state["be"]
+            # the stride comb's point sample (the learned trigger's grid sample): its grid interval's first cycle
+            b = math.floor(float(state["meas"].t_s) / cfg.trigger.comb_grid_s + 1e-9)
+            out["grid"].append(b != state.get("bin"))
+            state["bin"] = b
             t0 = time.perf_counter()
             c = ctl.step(state["meas"])
             dt = (time.perf_counter() - t0) * 1e6
@@ -126,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     workers = {"old": start(a.old), "new": start(a.new)}
     acc: dict[str, dict[str, Any]] = {
-        t: {"step": [], "qp": [], "stages": {}, "u": [], "trials": [], "trial_u": None} for t in workers
+        t: {"step": [], "qp": [], "stages": {}, "u": [], "grid": [], "trials": [], "trial_u": None} for t in workers
     }
     load0 = os.getloadavg()
     try:
@@ -137,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
                 d["step"] += out["step"]
                 d["qp"] += out["qp"]
                 d["u"] += out["u"]
+                d["grid"] += out["grid"]
                 for k, v in out["stages"].items():
                     d["stages"].setdefault(k, []).extend(v)
         for r in range(a.trial_rounds):
@@ -156,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
             "step_median_us": statistics.median(d["step"]),
             "step_p99_us": pct(d["step"], 99),
             "qp_median_us": statistics.median(d["qp"]),
+            "grid_median_us": statistics.median([v for v, g in zip(d["step"], d["grid"], strict=True) if g]),
+            "other_median_us": statistics.median([v for v, g in zip(d["step"], d["grid"], strict=True) if not g]),
             "stages_median_us": {k: statistics.median(v) for k, v in d["stages"].items()},
         }
         row["ratio"] = row["step_median_us"] / row["qp_median_us"]
@@ -184,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  {'':28s} {'old':>9s} {'new':>9s}")
     line("step median [us]", o["step_median_us"], n["step_median_us"])
     line("step p99 [us]", o["step_p99_us"], n["step_p99_us"])
+    line("grid-sample cycles median", o["grid_median_us"], n["grid_median_us"])
+    line("other cycles median", o["other_median_us"], n["other_median_us"])
     line("QP step median [us]", o["qp_median_us"], n["qp_median_us"])
     line("step / QP step", o["ratio"], n["ratio"])
     for k in o["stages_median_us"]:

@@ -156,6 +156,55 @@ def test_the_control_loop_walk_equals_the_batched_walk_of_the_training_script():
         assert np.ptp(one) > 1.0  # the rows reach different leaves
 
 
+def test_the_split_walk_layout_on_mixed_children_a_lone_leaf_and_rows_off_the_finite():
+    """:class:`SplitWalk`'s layout (each split's children neighbours, a split's leaf sibling compared on
+    the constant slot, so it stays where it is) on trees with a split and a leaf as children, a tree
+    that is a single leaf, padding, a walk shorter than the trees, and rows holding NaN and +-inf (the
+    walk itself, below :meth:`TreeEnsemble.score`'s finiteness check): the batched walk's numbers."""
+    f_a, f_b = FEATURES.index("r_lat"), FEATURES.index("v_fwd")
+    model = _stump(0.1)
+    model["trees"] = [
+        # root split; left a leaf, right a split with two leaves (a mixed pair, then a leaf pair); padding
+        {
+            "depth": 2,
+            "feature": [f_a, -1, f_b, -1, -1, -1],
+            "threshold": [0.0, 0.0, 0.5, 0.0, 0.0, 0.0],
+            "left": [1, 0, 3, 0, 0, 0],
+            "right": [2, 0, 4, 0, 0, 0],
+            "value": [0.1, -1.0, 0.2, 3.0, 5.0, 0.0],
+        },
+        {"depth": 1, "feature": [-1], "threshold": [0.0], "left": [0], "right": [0], "value": [0.25]},
+        # children stored in the other order (right before left in the arrays)
+        {
+            "depth": 2,
+            "feature": [f_b, f_a, -1, -1, -1],
+            "threshold": [-0.5, 0.3, 0.0, 0.0, 0.0],
+            "left": [4, 3, 0, 0, 0],
+            "right": [1, 2, 0, 0, 0],
+            "value": [0.0, 0.4, 7.0, 11.0, 13.0],
+        },
+    ]
+    rng = np.random.default_rng(5)
+    xs = rng.normal(size=(300, len(FEATURES)))
+    xs[:50, f_a] = 0.0  # on a threshold
+    xs[50:60, f_a] = math.nan
+    xs[60:70, f_b] = math.inf
+    xs[70:80, f_b] = -math.inf
+    xs[80:90] = math.nan  # the dummies' slot is not the row: they stay
+    for compare in ("float32", "float64"):
+        for depth in (1, 2):
+            m = copy.deepcopy({**model, "compare": compare})
+            for t in m["trees"]:
+                t["depth"] = min(t["depth"], depth)
+            ens = TreeEnsemble(m)
+            walk = ens._walk
+            # compared: the two split roots and their mixed pairs; after them the two leaf pairs and the lone leaf
+            assert walk.splits == 6 and walk.next_node.size == 11
+            one = np.array([ens.base + ens.rate * walk.leaf_sum(x, ens.float32) for x in xs])
+            np.testing.assert_array_equal(one, ens.scores(xs))
+            assert len(set(one.tolist())) >= 4  # the rows reach different leaves
+
+
 # -- the features: run time == training replay ------------------------------------------------------
 
 

@@ -388,10 +388,16 @@ class SplitWalk:
     ``x[feature] <= threshold``; a leaf stays where it is; after ``depth`` steps the node's value
     counts), with the same comparisons: each split's is made once, for all splits, and gives
     its next node (:attr:`next_node`: the left child where the comparison holds, the right one
-    elsewhere; a leaf's next node is itself), so each step of all trees is one lookup.  The nodes
-    are renumbered so that the splits come first (one contiguous comparison and choice).  The
-    values reached are summed by numpy's ``add.reduce`` in tree order, the sum
-    ``leaf[rows, node].sum()`` makes, so the score is the same float (``tests/test_hot_path.py``).
+    elsewhere; a leaf's next node is itself), so each step of all trees is one lookup.  The
+    reachable nodes are renumbered so that each split's children are neighbours (left, then
+    right), so its next node is ``right - go`` (``go`` the comparison as 0 / 1): one integer
+    subtraction instead of a copy and a masked copy.  The pairs holding a split and the splits'
+    roots come first (one contiguous comparison and subtraction); a leaf among them is compared
+    as ``0 <= inf`` on a constant slot after the row (always true) with its own id + 1 as its
+    "right", so its next node is itself whatever the row holds.  The leaf pairs and the leaf roots
+    follow (next node: themselves).  The values reached are summed by numpy's ``add.reduce`` in
+    tree order, the sum ``leaf[rows, node].sum()`` makes, so the score is the same float
+    (``tests/test_hot_path.py``, ``tests/test_learned.py``).
     A dozen numpy calls a row: at one grid sample in ten control cycles they run with cold
     caches, where each call costs several times its warm cost.
 
@@ -415,28 +421,50 @@ class SplitWalk:
         depth: int,
         n_features: int,
     ) -> None:
-        trees, n = feature.shape
-        flat = feature.ravel()
-        split = flat >= 0
-        order = np.concatenate([np.flatnonzero(split), np.flatnonzero(~split)])  # new id -> old flat id
-        new_id = np.empty(order.size, dtype=np.int64)
-        new_id[order] = np.arange(order.size)
-        off = (np.arange(trees) * n)[:, None]
-        self.splits = ns = int(split.sum())
-        self.left = new_id[(left + off).ravel()[order[:ns]]]  # the splits' children, new ids
-        self.right = new_id[(right + off).ravel()[order[:ns]]]
-        self.root = new_id[np.arange(trees) * n]
+        trees = feature.shape[0]
+        # the reachable nodes, renumbered: each split's two children side by side (left, right), the pairs
+        # with a split in them and the splits' roots first (the compared region), then the leaf pairs and
+        # the leaf roots.  A leaf in the compared region is compared against +inf on the constant slot
+        # ``x[n_features] = 0`` (always true), its right neighbour its "right child": it stays where it is.
+        region: list[list[tuple[int, int]]] = [[], []]  # (tree, node) in new order: compared, leaves
+        for i in range(trees):
+            region[0 if feature[i, 0] >= 0 else 1].append((i, 0))
+            stack = [0]
+            while stack:
+                j = stack.pop()
+                if feature[i, j] < 0:
+                    continue
+                lo, hi = int(left[i, j]), int(right[i, j])
+                both_leaves = feature[i, lo] < 0 and feature[i, hi] < 0
+                region[1 if both_leaves else 0].extend(((i, lo), (i, hi)))
+                stack.extend((hi, lo))
+        nodes = region[0] + region[1]
+        new_id = {node: k for k, node in enumerate(nodes)}
+        self.splits = ns = len(region[0])  # the compared region (splits and their leaf siblings)
+        self.root = np.array([new_id[(i, 0)] for i in range(trees)], dtype=np.int64)
         self.depth = depth
-        self.split_feature = flat[order[:ns]].copy()
-        self.split_threshold = threshold.ravel()[order[:ns]].copy()
-        self.value = value.ravel()[order].copy()
-        #: every node's next node for this row (the splits' set by :meth:`leaf_sum`; a leaf: itself)
-        self.next_node = np.arange(order.size, dtype=np.int64)
+        self.split_feature = np.full(ns, n_features, dtype=np.int64)
+        self.split_threshold = np.full(ns, math.inf)
+        self.right = np.arange(1, ns + 1, dtype=np.int64)  # a leaf's: its own id + 1 (its next: itself)
+        for k, (i, j) in enumerate(region[0]):
+            if feature[i, j] >= 0:
+                self.split_feature[k] = feature[i, j]
+                self.split_threshold[k] = threshold[i, j]
+                self.right[k] = new_id[(i, int(right[i, j]))]
+                assert new_id[(i, int(left[i, j]))] == self.right[k] - 1
+        self.value = np.array([value[i, j] for i, j in nodes])
+        #: every node's next node for this row (the compared region's set by :meth:`leaf_sum`; a leaf: itself)
+        self.next_node = np.arange(len(nodes), dtype=np.int64)
         self._next_split = self.next_node[:ns]
-        self._x = np.zeros(n_features)
+        self._xe = np.zeros(n_features + 1)  # the row and the constant slot 0
+        self._x_head = self._xe[:n_features]
         self._x32 = np.zeros(n_features, dtype=np.float32)
         self._xv = np.zeros(ns)
-        self._go_left = np.zeros(ns, dtype=bool)
+        # the comparisons as int64 0 / 1: their bools written into the low byte of each (the other bytes
+        # stay 0), so ``right - go`` is one int64 subtraction (a bool operand would be cast through a buffer)
+        self._go = np.zeros(ns, dtype=np.int64)
+        low = 0 if np.little_endian else 7
+        self._go_left = self._go.view(np.bool_).reshape(ns, 8)[:, low]
         self._nodes = (np.zeros(trees, dtype=np.int64), np.zeros(trees, dtype=np.int64))
         self._leaves = np.zeros(trees)
 
@@ -446,17 +474,14 @@ class SplitWalk:
         ``float32``: the row rounded to float32 first (scikit-learn's classic trees), then compared
         in float64, as :meth:`TreeEnsemble.scores` does.
         """
-        xs = x
         if float32:
             self._x32[...] = x  # the rounding of ``x.astype(np.float32)``
-            xs = self._x
-            xs[...] = self._x32
-        xs.take(self.split_feature, out=self._xv, mode="clip")  # indices in range by construction
-        go = self._go_left
-        np.less_equal(self._xv, self.split_threshold, out=go)
-        nxt = self._next_split
-        np.copyto(nxt, self.right)
-        np.copyto(nxt, self.left, where=go)
+            np.copyto(self._x_head, self._x32)
+        else:
+            np.copyto(self._x_head, x)
+        self._xe.take(self.split_feature, out=self._xv, mode="clip")  # indices in range by construction
+        np.less_equal(self._xv, self.split_threshold, out=self._go_left)
+        np.subtract(self.right, self._go, out=self._next_split)  # the left child where it holds, else the right
         node, other = self._nodes
         node[...] = self.root
         table = self.next_node
