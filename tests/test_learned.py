@@ -25,6 +25,7 @@ from walker_qp.errors import ConfigError
 from walker_qp.learned import (
     FEATURES,
     MODEL_PATH,
+    Z_FLOOR_MPS,
     GridFeatures,
     LearnedTrigger,
     TreeEnsemble,
@@ -722,3 +723,34 @@ def test_a_slow_forward_fall_the_sway_shows_is_detected_and_caught(rate):
     assert row["false_triggers"] == 0
     assert row["detection_latency_s"] is not None and row["detection_latency_s"] <= 0.4, row["detection_latency_s"]
     assert row["patient_caught"] and not row["patient_fell"]
+
+
+def test_the_sway_features_two_rows_a_call_are_the_one_dimensional_reductions():
+    """``GridFeatures._sway`` reduces the two windows of each quantity in one call (rows of a 2-D buffer,
+    each along itself): the numbers of ``ndarray.mean`` / ``ndarray.std`` on each window alone, over
+    histories of many scales, zeros among them, full and short, and a history array the comb's reset
+    replaced."""
+    gf = GridFeatures(TriggerConfig(kind="learned"))
+    rng = np.random.default_rng(31)
+    nh = gf.lag_h
+    for trial in range(300):
+        if trial == 150:
+            gf.reset()  # a new history array under the cached view
+        h = gf.comb.hist
+        h[...] = rng.normal(rng.normal(0.0, 0.1), 10.0 ** rng.uniform(-4.0, 1.0), h.shape)
+        h[rng.random(h.shape[0]) < 0.05, 1] = 0.0
+        m = int(rng.integers(1, h.shape[0] + 1)) if trial % 3 == 0 else h.shape[0]
+        p = int(rng.integers(1, 160))
+        ia = np.maximum(m - 1 - np.arange(gf.lag_mid), 0)
+        ib = np.maximum(ia - p, 0)
+        now, then = h[ia, 1], h[ib, 1]
+        e2 = (now - then) ** 2
+        deficit = np.abs(then) - np.abs(now)
+        want = (
+            math.sqrt(float(e2[:nh].mean())),
+            math.sqrt(float(e2.mean())),
+            float(deficit[:nh].mean()),
+            float(deficit.mean()),
+            math.log((float(now.std()) + Z_FLOOR_MPS) / (float(then.std()) + Z_FLOOR_MPS)),
+        )
+        assert gf._sway(m, p) == want, (trial, m, p)

@@ -197,7 +197,19 @@ class GridFeatures:
         self.lag_mid = max(self.lag_h, round(MID_WINDOW_S / self.comb.grid_s))
         self._back = np.arange(self.lag_mid)  # samples back from the newest, over the mid window
         # the sway windows (GridFeatures._sway), preallocated: newest first, and scratch of their length
-        self._now, self._then, self._e, self._work = (np.zeros(self.lag_mid) for _ in range(4))
+        # rows (now, then), (squared error, deficit) and scratch: one numpy call does both rows, each row
+        # reduced along itself (the pairwise sum of its own 1-D reduction: tests/test_hot_path.py)
+        self._nt, self._ed, self._work2 = (np.zeros((2, self.lag_mid)) for _ in range(3))
+        self._now, self._then = self._nt
+        self._err, self._deficit = self._ed
+        self._abs_now, self._abs_then = self._work2
+        self._ed_h = self._ed[:, : self.lag_h]  # the last H of both
+        self._sums = np.zeros(6)  # the sums over H and over the mid window of (error, deficit); (now, then)
+        self._sum_h, self._sum_m, self._mean_nt = self._sums[0:2], self._sums[2:4], self._sums[4:6]
+        self._mean_col = self._mean_nt[:, None]  # the two means, a column (broadcast along the rows)
+        self._var = np.zeros(2)  # the sums of squared deviations of now, then
+        self._rev: Array | None = None  # the comb's lateral velocity history, newest first (a view)
+        self._rev_of: Array | None = None  # the history array it is a view of
         self._ia = np.zeros(self.lag_mid, dtype=np.int64)
         self._ib = np.zeros(self.lag_mid, dtype=np.int64)
         # omega0 = sqrt(g / L) of the extrapolated centre of mass (Hof 2005), the XCoM trigger's own L
@@ -268,9 +280,10 @@ class GridFeatures:
     def _row(self, t_s: float) -> None:
         """The feature row of the grid sample the comb has just completed, into :attr:`x`.
 
-        Elementwise work in Python floats, the sums over the sway windows numpy's reductions
-        (:func:`mean_of`, :func:`std_of`: the very calls ``a.mean()`` and ``a.std()`` make) on
-        preallocated windows (issue #13): the same numbers as the numpy expressions.
+        Elementwise work in Python floats, the sums over the sway windows numpy's reductions (the
+        operations ``a.mean()`` and ``a.std()`` make, as :func:`mean_of` and :func:`std_of`; two
+        windows a call, each row reduced along itself) on preallocated windows (issue #13): the
+        same numbers as the numpy expressions.
         """
         comb = self.comb
         self.t_s = t_s
@@ -339,13 +352,19 @@ class GridFeatures:
         history when it is shorter), as the index arrays ``max(m - 1 - i, 0)`` and ``max(. - p, 0)``
         of the numpy form picked them.
         """
-        lat = self.comb.hist[:, 1]
-        now, then, e, work = self._now, self._then, self._e, self._work
+        hist = self.comb.hist
+        if self._rev_of is not hist:  # the comb's reset makes a new history array
+            self._rev, self._rev_of = hist[::-1, 1], hist
+        rev = self._rev
+        assert rev is not None
+        now, then = self._now, self._then
         top, n = m - 1, now.shape[0]
         if top - (n - 1) - p >= 0:  # both windows inside the history: plain runs, newest first
-            now[...] = lat[top - n + 1 : top + 1][::-1]
-            then[...] = lat[top - p - n + 1 : top - p + 1][::-1]
+            first = hist.shape[0] - 1 - top  # rev[first] = lat[top]
+            now[...] = rev[first : first + n]
+            then[...] = rev[first + p : first + p + n]
         else:  # a short history: the first row repeats (the index arrays clipped at 0)
+            lat = hist[:, 1]
             ia, ib = self._ia, self._ib
             np.subtract(top, self._back, out=ia)
             np.maximum(ia, 0, out=ia)
@@ -354,14 +373,25 @@ class GridFeatures:
             lat.take(ia, out=now)
             lat.take(ib, out=then)
         nh = self.lag_h
-        np.subtract(now, then, out=e)
-        np.multiply(e, e, out=e)
-        e_h, e_m = math.sqrt(mean_of(e[:nh])), math.sqrt(mean_of(e))
-        np.abs(then, out=e)
-        np.abs(now, out=work)
-        np.subtract(e, work, out=e)  # the deficit |v_lat then| - |v_lat now|
-        def_h, def_m = mean_of(e[:nh]), mean_of(e)
-        ratio = math.log((std_of(now, work) + Z_FLOOR_MPS) / (std_of(then, work) + Z_FLOOR_MPS))
+        err = self._err
+        np.subtract(now, then, out=err)
+        np.multiply(err, err, out=err)
+        np.abs(self._nt, out=self._work2)
+        np.subtract(self._abs_then, self._abs_now, out=self._deficit)  # |v_lat then| - |v_lat now|
+        np.add.reduce(self._ed_h, axis=1, out=self._sum_h)
+        np.add.reduce(self._ed, axis=1, out=self._sum_m)
+        # the spreads, as ndarray.std: the mean (sum over count), the squared deviations, their sum
+        np.add.reduce(self._nt, axis=1, out=self._mean_nt)
+        np.divide(self._mean_nt, n, out=self._mean_nt)
+        work = self._work2
+        np.subtract(self._nt, self._mean_col, out=work)
+        np.multiply(work, work, out=work)
+        np.add.reduce(work, axis=1, out=self._var)
+        s_eh, s_dh, s_em, s_dm = self._sums[:4].tolist()
+        v_now, v_then = self._var.tolist()
+        e_h, e_m = math.sqrt(s_eh / nh), math.sqrt(s_em / n)
+        def_h, def_m = s_dh / nh, s_dm / n
+        ratio = math.log((math.sqrt(v_now / n) + Z_FLOOR_MPS) / (math.sqrt(v_then / n) + Z_FLOOR_MPS))
         return e_h, e_m, def_h, def_m, ratio
 
 
