@@ -27,7 +27,7 @@ from sim.patient import Fall, Segment, sway_shape
 from sim.scenario import Scenario, shipped
 from tests.gait import synthetic_gait
 from walker_qp.config import TriggerConfig
-from walker_qp.stride_comb import StrideCombTrigger, amdf_period, prediction_gain, stride_comb
+from walker_qp.stride_comb import StrideCombTrigger, amdf_period, prediction_gain, stride_comb, stride_comb_floats
 from walker_qp.triggers import TriggerInputs, make_trigger
 
 CFG = TriggerConfig(kind="stride_comb")
@@ -343,3 +343,17 @@ def test_tuning_replay_names_the_moment_of_a_false_trigger():
     assert segment_at(rec, 3.5) == "straight>stop"
     assert segment_at(rec, 4.0) == "stop>side_step"
     assert segment_at(rec, 9.0) == "side_step>end"
+
+
+def test_the_two_column_comb_is_the_general_form_bit_for_bit():
+    """:func:`stride_comb_floats` on the trigger's two columns (written out per column) against its general
+    form (a third column makes it take that path; each column is computed alone), on whole and
+    fractional stride lags, with and without the gain."""
+    rng = np.random.default_rng(41)
+    v3 = rng.normal(0.0, 0.3, (339, 3))
+    for k in range(3000):
+        n = int(rng.integers(180, 340))
+        lag_t = float(rng.integers(60, 150)) if k % 4 == 0 else float(rng.uniform(60.0, 150.0))
+        g = (1.0, 1.0, 1.0) if k % 2 else tuple(rng.uniform(0.0, 1.0, 3).tolist())
+        general = stride_comb_floats(v3[:n], 15, lag_t, g)
+        assert stride_comb_floats(np.ascontiguousarray(v3[:n, :2]), 15, lag_t, g[:2]) == general[:2], k

@@ -88,6 +88,8 @@ def stride_comb_floats(v: Array, lag_h: int, lag_t: float, gain: Sequence[float]
     order, as on numpy rows.
     """
     n = v.shape[0] - 1
+    if v.shape[1] == 2:  # the trigger's (forward, lateral): the same operations written out per column
+        return _comb_xy(v, n, lag_h, lag_t, gain)
 
     def at(lag: float) -> list[float]:
         pos = n - lag
@@ -102,6 +104,31 @@ def stride_comb_floats(v: Array, lag_h: int, lag_t: float, gain: Sequence[float]
     now, back = v[n].tolist(), v[n - lag_h].tolist()
     then, before = at(lag_t), at(lag_t + lag_h)
     return [(a - b) - g * (c - d) for a, b, c, d, g in zip(now, back, then, before, gain, strict=True)]
+
+
+def _comb_xy(v: Array, n: int, lag_h: int, lag_t: float, gain: Sequence[float]) -> list[float]:
+    """:func:`stride_comb_floats` of a two-column history: each lagged row and its neighbour in one
+    slice (both interpolation points), the operations of the general form in its order per column."""
+    a0, a1 = v[n].tolist()
+    b0, b1 = v[n - lag_h].tolist()
+    pos = n - lag_t
+    i = math.floor(pos)
+    f = pos - i
+    if f == 0.0:
+        c0, c1 = v[i].tolist()
+    else:
+        (p0, p1), (q0, q1) = v[i : i + 2].tolist()
+        c0, c1 = p0 + f * (q0 - p0), p1 + f * (q1 - p1)
+    pos = n - (lag_t + lag_h)
+    i = math.floor(pos)
+    f = pos - i
+    if f == 0.0:
+        d0, d1 = v[i].tolist()
+    else:
+        (p0, p1), (q0, q1) = v[i : i + 2].tolist()
+        d0, d1 = p0 + f * (q0 - p0), p1 + f * (q1 - p1)
+    g0, g1 = gain
+    return [(a0 - b0) - g0 * (c0 - d0), (a1 - b1) - g1 * (c1 - d1)]
 
 
 def prediction_gain(cross: float, e_ref: float) -> float:
