@@ -513,9 +513,12 @@ class SplitWalk:
         np.less_equal(self._xv, self.split_threshold, out=self._go_left)
         np.subtract(self.right, self._go, out=self._next_split)  # the left child where it holds, else the right
         node, other = self._nodes
-        node[...] = self.root
         table = self.next_node
-        for _ in range(self.depth):
+        if self.depth > 0:
+            table.take(self.root, out=node, mode="clip")  # the first step, from the roots
+        else:
+            node[...] = self.root
+        for _ in range(self.depth - 1):
             table.take(node, out=other, mode="clip")
             node, other = other, node
         self.value.take(node, out=self._leaves, mode="clip")
