@@ -25,6 +25,7 @@ from walker_qp.errors import ConfigError
 from walker_qp.learned import (
     FEATURES,
     MODEL_PATH,
+    Z_FLOOR_MPS,
     GridFeatures,
     LearnedTrigger,
     TreeEnsemble,
@@ -154,6 +155,55 @@ def test_the_control_loop_walk_equals_the_batched_walk_of_the_training_script():
         one = np.array([ens.score(x) for x in xs])
         np.testing.assert_array_equal(one, ens.scores(xs))
         assert np.ptp(one) > 1.0  # the rows reach different leaves
+
+
+def test_the_split_walk_layout_on_mixed_children_a_lone_leaf_and_rows_off_the_finite():
+    """:class:`SplitWalk`'s layout (each split's children neighbours, a split's leaf sibling compared on
+    the constant slot, so it stays where it is) on trees with a split and a leaf as children, a tree
+    that is a single leaf, padding, a walk shorter than the trees, and rows holding NaN and +-inf (the
+    walk itself, below :meth:`TreeEnsemble.score`'s finiteness check): the batched walk's numbers."""
+    f_a, f_b = FEATURES.index("r_lat"), FEATURES.index("v_fwd")
+    model = _stump(0.1)
+    model["trees"] = [
+        # root split; left a leaf, right a split with two leaves (a mixed pair, then a leaf pair); padding
+        {
+            "depth": 2,
+            "feature": [f_a, -1, f_b, -1, -1, -1],
+            "threshold": [0.0, 0.0, 0.5, 0.0, 0.0, 0.0],
+            "left": [1, 0, 3, 0, 0, 0],
+            "right": [2, 0, 4, 0, 0, 0],
+            "value": [0.1, -1.0, 0.2, 3.0, 5.0, 0.0],
+        },
+        {"depth": 1, "feature": [-1], "threshold": [0.0], "left": [0], "right": [0], "value": [0.25]},
+        # children stored in the other order (right before left in the arrays)
+        {
+            "depth": 2,
+            "feature": [f_b, f_a, -1, -1, -1],
+            "threshold": [-0.5, 0.3, 0.0, 0.0, 0.0],
+            "left": [4, 3, 0, 0, 0],
+            "right": [1, 2, 0, 0, 0],
+            "value": [0.0, 0.4, 7.0, 11.0, 13.0],
+        },
+    ]
+    rng = np.random.default_rng(5)
+    xs = rng.normal(size=(300, len(FEATURES)))
+    xs[:50, f_a] = 0.0  # on a threshold
+    xs[50:60, f_a] = math.nan
+    xs[60:70, f_b] = math.inf
+    xs[70:80, f_b] = -math.inf
+    xs[80:90] = math.nan  # the dummies' slot is not the row: they stay
+    for compare in ("float32", "float64"):
+        for depth in (1, 2):
+            m = copy.deepcopy({**model, "compare": compare})
+            for t in m["trees"]:
+                t["depth"] = min(t["depth"], depth)
+            ens = TreeEnsemble(m)
+            walk = ens._walk
+            # compared: the two split roots and their mixed pairs; after them the two leaf pairs and the lone leaf
+            assert walk.splits == 6 and walk.next_node.size == 11
+            one = np.array([ens.base + ens.rate * walk.leaf_sum(x, ens.float32) for x in xs])
+            np.testing.assert_array_equal(one, ens.scores(xs))
+            assert len(set(one.tolist())) >= 4  # the rows reach different leaves
 
 
 # -- the features: run time == training replay ------------------------------------------------------
@@ -673,3 +723,34 @@ def test_a_slow_forward_fall_the_sway_shows_is_detected_and_caught(rate):
     assert row["false_triggers"] == 0
     assert row["detection_latency_s"] is not None and row["detection_latency_s"] <= 0.4, row["detection_latency_s"]
     assert row["patient_caught"] and not row["patient_fell"]
+
+
+def test_the_sway_features_two_rows_a_call_are_the_one_dimensional_reductions():
+    """``GridFeatures._sway`` reduces the two windows of each quantity in one call (rows of a 2-D buffer,
+    each along itself): the numbers of ``ndarray.mean`` / ``ndarray.std`` on each window alone, over
+    histories of many scales, zeros among them, full and short, and a history array the comb's reset
+    replaced."""
+    gf = GridFeatures(TriggerConfig(kind="learned"))
+    rng = np.random.default_rng(31)
+    nh = gf.lag_h
+    for trial in range(300):
+        if trial == 150:
+            gf.reset()  # a new history array under the cached view
+        h = gf.comb.hist
+        h[...] = rng.normal(rng.normal(0.0, 0.1), 10.0 ** rng.uniform(-4.0, 1.0), h.shape)
+        h[rng.random(h.shape[0]) < 0.05, 1] = 0.0
+        m = int(rng.integers(1, h.shape[0] + 1)) if trial % 3 == 0 else h.shape[0]
+        p = int(rng.integers(1, 160))
+        ia = np.maximum(m - 1 - np.arange(gf.lag_mid), 0)
+        ib = np.maximum(ia - p, 0)
+        now, then = h[ia, 1], h[ib, 1]
+        e2 = (now - then) ** 2
+        deficit = np.abs(then) - np.abs(now)
+        want = (
+            math.sqrt(float(e2[:nh].mean())),
+            math.sqrt(float(e2.mean())),
+            float(deficit[:nh].mean()),
+            float(deficit.mean()),
+            math.log((float(now.std()) + Z_FLOOR_MPS) / (float(then.std()) + Z_FLOOR_MPS)),
+        )
+        assert gf._sway(m, p) == want, (trial, m, p)

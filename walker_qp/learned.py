@@ -197,7 +197,19 @@ class GridFeatures:
         self.lag_mid = max(self.lag_h, round(MID_WINDOW_S / self.comb.grid_s))
         self._back = np.arange(self.lag_mid)  # samples back from the newest, over the mid window
         # the sway windows (GridFeatures._sway), preallocated: newest first, and scratch of their length
-        self._now, self._then, self._e, self._work = (np.zeros(self.lag_mid) for _ in range(4))
+        # rows (now, then), (squared error, deficit) and scratch: one numpy call does both rows, each row
+        # reduced along itself (the pairwise sum of its own 1-D reduction: tests/test_hot_path.py)
+        self._nt, self._ed, self._work2 = (np.zeros((2, self.lag_mid)) for _ in range(3))
+        self._now, self._then = self._nt
+        self._err, self._deficit = self._ed
+        self._abs_now, self._abs_then = self._work2
+        self._ed_h = self._ed[:, : self.lag_h]  # the last H of both
+        self._sums = np.zeros(6)  # the sums over H and over the mid window of (error, deficit); (now, then)
+        self._sum_h, self._sum_m, self._mean_nt = self._sums[0:2], self._sums[2:4], self._sums[4:6]
+        self._mean_col = self._mean_nt[:, None]  # the two means, a column (broadcast along the rows)
+        self._var = np.zeros(2)  # the sums of squared deviations of now, then
+        self._rev: Array | None = None  # the comb's lateral velocity history, newest first (a view)
+        self._rev_of: Array | None = None  # the history array it is a view of
         self._ia = np.zeros(self.lag_mid, dtype=np.int64)
         self._ib = np.zeros(self.lag_mid, dtype=np.int64)
         # omega0 = sqrt(g / L) of the extrapolated centre of mass (Hof 2005), the XCoM trigger's own L
@@ -268,9 +280,10 @@ class GridFeatures:
     def _row(self, t_s: float) -> None:
         """The feature row of the grid sample the comb has just completed, into :attr:`x`.
 
-        Elementwise work in Python floats, the sums over the sway windows numpy's reductions
-        (:func:`mean_of`, :func:`std_of`: the very calls ``a.mean()`` and ``a.std()`` make) on
-        preallocated windows (issue #13): the same numbers as the numpy expressions.
+        Elementwise work in Python floats, the sums over the sway windows numpy's reductions (the
+        operations ``a.mean()`` and ``a.std()`` make, as :func:`mean_of` and :func:`std_of`; two
+        windows a call, each row reduced along itself) on preallocated windows (issue #13): the
+        same numbers as the numpy expressions.
         """
         comb = self.comb
         self.t_s = t_s
@@ -339,13 +352,19 @@ class GridFeatures:
         history when it is shorter), as the index arrays ``max(m - 1 - i, 0)`` and ``max(. - p, 0)``
         of the numpy form picked them.
         """
-        lat = self.comb.hist[:, 1]
-        now, then, e, work = self._now, self._then, self._e, self._work
+        hist = self.comb.hist
+        if self._rev_of is not hist:  # the comb's reset makes a new history array
+            self._rev, self._rev_of = hist[::-1, 1], hist
+        rev = self._rev
+        assert rev is not None
+        now, then = self._now, self._then
         top, n = m - 1, now.shape[0]
         if top - (n - 1) - p >= 0:  # both windows inside the history: plain runs, newest first
-            now[...] = lat[top - n + 1 : top + 1][::-1]
-            then[...] = lat[top - p - n + 1 : top - p + 1][::-1]
+            first = hist.shape[0] - 1 - top  # rev[first] = lat[top]
+            now[...] = rev[first : first + n]
+            then[...] = rev[first + p : first + p + n]
         else:  # a short history: the first row repeats (the index arrays clipped at 0)
+            lat = hist[:, 1]
             ia, ib = self._ia, self._ib
             np.subtract(top, self._back, out=ia)
             np.maximum(ia, 0, out=ia)
@@ -354,14 +373,25 @@ class GridFeatures:
             lat.take(ia, out=now)
             lat.take(ib, out=then)
         nh = self.lag_h
-        np.subtract(now, then, out=e)
-        np.multiply(e, e, out=e)
-        e_h, e_m = math.sqrt(mean_of(e[:nh])), math.sqrt(mean_of(e))
-        np.abs(then, out=e)
-        np.abs(now, out=work)
-        np.subtract(e, work, out=e)  # the deficit |v_lat then| - |v_lat now|
-        def_h, def_m = mean_of(e[:nh]), mean_of(e)
-        ratio = math.log((std_of(now, work) + Z_FLOOR_MPS) / (std_of(then, work) + Z_FLOOR_MPS))
+        err = self._err
+        np.subtract(now, then, out=err)
+        np.multiply(err, err, out=err)
+        np.abs(self._nt, out=self._work2)
+        np.subtract(self._abs_then, self._abs_now, out=self._deficit)  # |v_lat then| - |v_lat now|
+        np.add.reduce(self._ed_h, axis=1, out=self._sum_h)
+        np.add.reduce(self._ed, axis=1, out=self._sum_m)
+        # the spreads, as ndarray.std: the mean (sum over count), the squared deviations, their sum
+        np.add.reduce(self._nt, axis=1, out=self._mean_nt)
+        np.divide(self._mean_nt, n, out=self._mean_nt)
+        work = self._work2
+        np.subtract(self._nt, self._mean_col, out=work)
+        np.multiply(work, work, out=work)
+        np.add.reduce(work, axis=1, out=self._var)
+        s_eh, s_dh, s_em, s_dm = self._sums[:4].tolist()
+        v_now, v_then = self._var.tolist()
+        e_h, e_m = math.sqrt(s_eh / nh), math.sqrt(s_em / n)
+        def_h, def_m = s_dh / nh, s_dm / n
+        ratio = math.log((math.sqrt(v_now / n) + Z_FLOOR_MPS) / (math.sqrt(v_then / n) + Z_FLOOR_MPS))
         return e_h, e_m, def_h, def_m, ratio
 
 
@@ -388,10 +418,16 @@ class SplitWalk:
     ``x[feature] <= threshold``; a leaf stays where it is; after ``depth`` steps the node's value
     counts), with the same comparisons: each split's is made once, for all splits, and gives
     its next node (:attr:`next_node`: the left child where the comparison holds, the right one
-    elsewhere; a leaf's next node is itself), so each step of all trees is one lookup.  The nodes
-    are renumbered so that the splits come first (one contiguous comparison and choice).  The
-    values reached are summed by numpy's ``add.reduce`` in tree order, the sum
-    ``leaf[rows, node].sum()`` makes, so the score is the same float (``tests/test_hot_path.py``).
+    elsewhere; a leaf's next node is itself), so each step of all trees is one lookup.  The
+    reachable nodes are renumbered so that each split's children are neighbours (left, then
+    right), so its next node is ``right - go`` (``go`` the comparison as 0 / 1): one integer
+    subtraction instead of a copy and a masked copy.  The pairs holding a split and the splits'
+    roots come first (one contiguous comparison and subtraction); a leaf among them is compared
+    as ``0 <= inf`` on a constant slot after the row (always true) with its own id + 1 as its
+    "right", so its next node is itself whatever the row holds.  The leaf pairs and the leaf roots
+    follow (next node: themselves).  The values reached are summed by numpy's ``add.reduce`` in
+    tree order, the sum ``leaf[rows, node].sum()`` makes, so the score is the same float
+    (``tests/test_hot_path.py``, ``tests/test_learned.py``).
     A dozen numpy calls a row: at one grid sample in ten control cycles they run with cold
     caches, where each call costs several times its warm cost.
 
@@ -415,28 +451,50 @@ class SplitWalk:
         depth: int,
         n_features: int,
     ) -> None:
-        trees, n = feature.shape
-        flat = feature.ravel()
-        split = flat >= 0
-        order = np.concatenate([np.flatnonzero(split), np.flatnonzero(~split)])  # new id -> old flat id
-        new_id = np.empty(order.size, dtype=np.int64)
-        new_id[order] = np.arange(order.size)
-        off = (np.arange(trees) * n)[:, None]
-        self.splits = ns = int(split.sum())
-        self.left = new_id[(left + off).ravel()[order[:ns]]]  # the splits' children, new ids
-        self.right = new_id[(right + off).ravel()[order[:ns]]]
-        self.root = new_id[np.arange(trees) * n]
+        trees = feature.shape[0]
+        # the reachable nodes, renumbered: each split's two children side by side (left, right), the pairs
+        # with a split in them and the splits' roots first (the compared region), then the leaf pairs and
+        # the leaf roots.  A leaf in the compared region is compared against +inf on the constant slot
+        # ``x[n_features] = 0`` (always true), its right neighbour its "right child": it stays where it is.
+        region: list[list[tuple[int, int]]] = [[], []]  # (tree, node) in new order: compared, leaves
+        for i in range(trees):
+            region[0 if feature[i, 0] >= 0 else 1].append((i, 0))
+            stack = [0]
+            while stack:
+                j = stack.pop()
+                if feature[i, j] < 0:
+                    continue
+                lo, hi = int(left[i, j]), int(right[i, j])
+                both_leaves = feature[i, lo] < 0 and feature[i, hi] < 0
+                region[1 if both_leaves else 0].extend(((i, lo), (i, hi)))
+                stack.extend((hi, lo))
+        nodes = region[0] + region[1]
+        new_id = {node: k for k, node in enumerate(nodes)}
+        self.splits = ns = len(region[0])  # the compared region (splits and their leaf siblings)
+        self.root = np.array([new_id[(i, 0)] for i in range(trees)], dtype=np.int64)
         self.depth = depth
-        self.split_feature = flat[order[:ns]].copy()
-        self.split_threshold = threshold.ravel()[order[:ns]].copy()
-        self.value = value.ravel()[order].copy()
-        #: every node's next node for this row (the splits' set by :meth:`leaf_sum`; a leaf: itself)
-        self.next_node = np.arange(order.size, dtype=np.int64)
+        self.split_feature = np.full(ns, n_features, dtype=np.int64)
+        self.split_threshold = np.full(ns, math.inf)
+        self.right = np.arange(1, ns + 1, dtype=np.int64)  # a leaf's: its own id + 1 (its next: itself)
+        for k, (i, j) in enumerate(region[0]):
+            if feature[i, j] >= 0:
+                self.split_feature[k] = feature[i, j]
+                self.split_threshold[k] = threshold[i, j]
+                self.right[k] = new_id[(i, int(right[i, j]))]
+                assert new_id[(i, int(left[i, j]))] == self.right[k] - 1
+        self.value = np.array([value[i, j] for i, j in nodes])
+        #: every node's next node for this row (the compared region's set by :meth:`leaf_sum`; a leaf: itself)
+        self.next_node = np.arange(len(nodes), dtype=np.int64)
         self._next_split = self.next_node[:ns]
-        self._x = np.zeros(n_features)
+        self._xe = np.zeros(n_features + 1)  # the row and the constant slot 0
+        self._x_head = self._xe[:n_features]
         self._x32 = np.zeros(n_features, dtype=np.float32)
         self._xv = np.zeros(ns)
-        self._go_left = np.zeros(ns, dtype=bool)
+        # the comparisons as int64 0 / 1: their bools written into the low byte of each (the other bytes
+        # stay 0), so ``right - go`` is one int64 subtraction (a bool operand would be cast through a buffer)
+        self._go = np.zeros(ns, dtype=np.int64)
+        low = 0 if np.little_endian else 7
+        self._go_left = self._go.view(np.bool_).reshape(ns, 8)[:, low]
         self._nodes = (np.zeros(trees, dtype=np.int64), np.zeros(trees, dtype=np.int64))
         self._leaves = np.zeros(trees)
 
@@ -446,21 +504,21 @@ class SplitWalk:
         ``float32``: the row rounded to float32 first (scikit-learn's classic trees), then compared
         in float64, as :meth:`TreeEnsemble.scores` does.
         """
-        xs = x
         if float32:
             self._x32[...] = x  # the rounding of ``x.astype(np.float32)``
-            xs = self._x
-            xs[...] = self._x32
-        xs.take(self.split_feature, out=self._xv, mode="clip")  # indices in range by construction
-        go = self._go_left
-        np.less_equal(self._xv, self.split_threshold, out=go)
-        nxt = self._next_split
-        np.copyto(nxt, self.right)
-        np.copyto(nxt, self.left, where=go)
+            np.copyto(self._x_head, self._x32)
+        else:
+            np.copyto(self._x_head, x)
+        self._xe.take(self.split_feature, out=self._xv, mode="clip")  # indices in range by construction
+        np.less_equal(self._xv, self.split_threshold, out=self._go_left)
+        np.subtract(self.right, self._go, out=self._next_split)  # the left child where it holds, else the right
         node, other = self._nodes
-        node[...] = self.root
         table = self.next_node
-        for _ in range(self.depth):
+        if self.depth > 0:
+            table.take(self.root, out=node, mode="clip")  # the first step, from the roots
+        else:
+            node[...] = self.root
+        for _ in range(self.depth - 1):
             table.take(node, out=other, mode="clip")
             node, other = other, node
         self.value.take(node, out=self._leaves, mode="clip")
