@@ -65,3 +65,24 @@ def synthetic_gait(
             )
         )
     return out
+
+
+def sway_reference(h: np.ndarray, m: int, p: int, lag_mid: int, lag_h: int) -> tuple[float, ...]:
+    """What ``GridFeatures._sway(m, p)`` must return for the history ``h`` (column 1 the lateral
+    velocity), by plain 1-D numpy: the RMS over the last ``lag_h`` / ``lag_mid`` samples of ``v_lat``
+    minus ``v_lat`` one stride (``p`` samples) earlier, the sway's deficit over the same windows and
+    the log ratio of the spreads (walker_qp.learned)."""
+    from walker_qp.learned import Z_FLOOR_MPS
+
+    ia = np.maximum(m - 1 - np.arange(lag_mid), 0)
+    ib = np.maximum(ia - p, 0)
+    now, then = h[ia, 1], h[ib, 1]
+    e2 = (now - then) ** 2
+    deficit = np.abs(then) - np.abs(now)
+    return (
+        math.sqrt(float(e2[:lag_h].mean())),
+        math.sqrt(float(e2.mean())),
+        float(deficit[:lag_h].mean()),
+        float(deficit.mean()),
+        math.log((float(now.std()) + Z_FLOOR_MPS) / (float(then.std()) + Z_FLOOR_MPS)),
+    )

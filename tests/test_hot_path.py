@@ -424,8 +424,9 @@ def test_mean_of_and_std_of_are_numpys_bit_for_bit() -> None:
 def test_sway_features_are_the_numpy_expressions_bit_for_bit() -> None:
     """``GridFeatures._sway`` (preallocated windows, plain runs or clipped indices) against the numpy
     expressions it replaces, on short histories (the first row repeats) and full ones, every lag."""
+    from tests.gait import sway_reference
     from walker_qp.config import TriggerConfig
-    from walker_qp.learned import Z_FLOOR_MPS, GridFeatures
+    from walker_qp.learned import GridFeatures
 
     gf = GridFeatures(TriggerConfig(kind="learned"))
     h = gf.comb.hist
@@ -435,19 +436,7 @@ def test_sway_features_are_the_numpy_expressions_bit_for_bit() -> None:
     nh = gf.lag_h
     for m in [1, 2, gf.lag_mid - 1, gf.lag_mid, gf.lag_mid + 1, 60, 100, 200, h.shape[0]]:
         for p in (1, 30, 60, 110, 150):
-            ia = np.maximum(m - 1 - np.arange(gf.lag_mid), 0)
-            ib = np.maximum(ia - p, 0)
-            lat_now, lat_then = h[ia, 1], h[ib, 1]
-            e2 = (lat_now - lat_then) ** 2
-            deficit = np.abs(lat_then) - np.abs(lat_now)
-            want = (
-                math.sqrt(float(e2[:nh].mean())),
-                math.sqrt(float(e2.mean())),
-                float(deficit[:nh].mean()),
-                float(deficit.mean()),
-                math.log((float(lat_now.std()) + Z_FLOOR_MPS) / (float(lat_then.std()) + Z_FLOOR_MPS)),
-            )
-            assert gf._sway(m, p) == want, (m, p)
+            assert gf._sway(m, p) == sway_reference(h, m, p, gf.lag_mid, nh), (m, p)
 
 
 def test_learned_trigger_step_allocates_nothing_that_lives_on() -> None:

@@ -19,13 +19,13 @@ import pytest
 from sim.scenario import Scenario, shipped
 from sim.train_detector import cusum, decide, labels, main, mirror, record, replay, runmin
 from sim.train_detector import events as offline_events
+from tests.gait import sway_reference
 from tests.gait import synthetic_gait as _gait
 from walker_qp.config import TriggerConfig, WalkerConfig
 from walker_qp.errors import ConfigError
 from walker_qp.learned import (
     FEATURES,
     MODEL_PATH,
-    Z_FLOOR_MPS,
     GridFeatures,
     LearnedTrigger,
     TreeEnsemble,
@@ -741,16 +741,4 @@ def test_the_sway_features_two_rows_a_call_are_the_one_dimensional_reductions():
         h[rng.random(h.shape[0]) < 0.05, 1] = 0.0
         m = int(rng.integers(1, h.shape[0] + 1)) if trial % 3 == 0 else h.shape[0]
         p = int(rng.integers(1, 160))
-        ia = np.maximum(m - 1 - np.arange(gf.lag_mid), 0)
-        ib = np.maximum(ia - p, 0)
-        now, then = h[ia, 1], h[ib, 1]
-        e2 = (now - then) ** 2
-        deficit = np.abs(then) - np.abs(now)
-        want = (
-            math.sqrt(float(e2[:nh].mean())),
-            math.sqrt(float(e2.mean())),
-            float(deficit[:nh].mean()),
-            float(deficit.mean()),
-            math.log((float(now.std()) + Z_FLOOR_MPS) / (float(then.std()) + Z_FLOOR_MPS)),
-        )
-        assert gf._sway(m, p) == want, (trial, m, p)
+        assert gf._sway(m, p) == sway_reference(h, m, p, gf.lag_mid, nh), (trial, m, p)

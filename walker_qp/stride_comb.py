@@ -106,27 +106,25 @@ def stride_comb_floats(v: Array, lag_h: int, lag_t: float, gain: Sequence[float]
     return [(a - b) - g * (c - d) for a, b, c, d, g in zip(now, back, then, before, gain, strict=True)]
 
 
+def _row_at(v: Array, pos: float) -> tuple[float, float]:
+    """The two-column history at the fractional row ``pos``: the row itself, or the linear
+    interpolation of its two neighbours taken in one slice (the general form's operations)."""
+    i = math.floor(pos)
+    f = pos - i
+    if f == 0.0:
+        r0, r1 = v[i].tolist()
+        return r0, r1
+    (p0, p1), (q0, q1) = v[i : i + 2].tolist()
+    return p0 + f * (q0 - p0), p1 + f * (q1 - p1)
+
+
 def _comb_xy(v: Array, n: int, lag_h: int, lag_t: float, gain: Sequence[float]) -> list[float]:
     """:func:`stride_comb_floats` of a two-column history: each lagged row and its neighbour in one
     slice (both interpolation points), the operations of the general form in its order per column."""
     a0, a1 = v[n].tolist()
     b0, b1 = v[n - lag_h].tolist()
-    pos = n - lag_t
-    i = math.floor(pos)
-    f = pos - i
-    if f == 0.0:
-        c0, c1 = v[i].tolist()
-    else:
-        (p0, p1), (q0, q1) = v[i : i + 2].tolist()
-        c0, c1 = p0 + f * (q0 - p0), p1 + f * (q1 - p1)
-    pos = n - (lag_t + lag_h)
-    i = math.floor(pos)
-    f = pos - i
-    if f == 0.0:
-        d0, d1 = v[i].tolist()
-    else:
-        (p0, p1), (q0, q1) = v[i : i + 2].tolist()
-        d0, d1 = p0 + f * (q0 - p0), p1 + f * (q1 - p1)
+    c0, c1 = _row_at(v, n - lag_t)
+    d0, d1 = _row_at(v, n - (lag_t + lag_h))
     g0, g1 = gain
     return [(a0 - b0) - g0 * (c0 - d0), (a1 - b1) - g1 * (c1 - d1)]
 
