@@ -408,19 +408,6 @@ def test_split_walk_is_the_tree_walk_bit_for_bit() -> None:
         assert np.ptp(got) > 1.0  # the rows reach different leaves
 
 
-def test_mean_of_and_std_of_are_numpys_bit_for_bit() -> None:
-    """``learned.mean_of`` / ``std_of`` (numpy's own reductions without the wrappers) against
-    ``ndarray.mean`` / ``ndarray.std`` on every length the sway windows use and more."""
-    from walker_qp.learned import mean_of, std_of
-
-    rng = np.random.default_rng(22)
-    for n in range(1, 140):
-        for scale in (1e-3, 1.0, 1e3):
-            a = rng.normal(0.3, scale, n)
-            a[rng.random(n) < 0.1] = 0.0
-            assert mean_of(a) == float(a.mean()) and std_of(a, np.empty(n)) == float(a.std()), n
-
-
 def test_sway_features_are_the_numpy_expressions_bit_for_bit() -> None:
     """``GridFeatures._sway`` (preallocated windows, plain runs or clipped indices) against the numpy
     expressions it replaces, on short histories (the first row repeats) and full ones, every lag."""

@@ -615,14 +615,13 @@ class Odometry:
         h1, h2 = 0.5 * dd1 * dinv, 0.5 * dd2 * dinv
         j00, j01, j10, j11 = self._jw
         lx1, ly1, lx2, ly2 = j00 * d0 + j01 * d1, j10 * d0 + j11 * d1, j00 * d2 + j01 * d3, j10 * d2 + j11 * d3
-        c1, s1, c2, s2 = fr.cs
-        ddx = (c2 * lx2 - s2 * ly2) - (c1 * lx1 - s1 * ly1)
-        ddy = (s2 * lx2 + c2 * ly2) - (s1 * lx1 + c1 * ly1)
-        dpsi = (bx * ddy - by * ddx) / bb
         cos, sin = math.cos, math.sin
-        for _ in range(MID_ANGLE_ITERATIONS):
-            m1, m2 = a1 + h1 - 0.5 * dpsi, a2 + h2 - 0.5 * dpsi
-            c1, s1, c2, s2 = cos(m1), sin(m1), cos(m2), sin(m2)
+        c1, s1, c2, s2 = fr.cs
+        dpsi = 0.0  # set by the first pass (at the start angles), read from the second on
+        for it in range(MID_ANGLE_ITERATIONS + 1):  # at the start angles, then at the mid angles
+            if it:
+                m1, m2 = a1 + h1 - 0.5 * dpsi, a2 + h2 - 0.5 * dpsi
+                c1, s1, c2, s2 = cos(m1), sin(m1), cos(m2), sin(m2)
             ddx = (c2 * lx2 - s2 * ly2) - (c1 * lx1 - s1 * ly1)
             ddy = (s2 * lx2 + c2 * ly2) - (s1 * lx1 + c1 * ly1)
             dpsi = (bx * ddy - by * ddx) / bb

@@ -208,7 +208,7 @@ class GridFeatures:
         self._sum_h, self._sum_m, self._mean_nt = self._sums[0:2], self._sums[2:4], self._sums[4:6]
         self._mean_col = self._mean_nt[:, None]  # the two means, a column (broadcast along the rows)
         self._var = np.zeros(2)  # the sums of squared deviations of now, then
-        self._rev: Array | None = None  # the comb's lateral velocity history, newest first (a view)
+        self._rev: Array = np.zeros(0)  # the comb's lateral velocity history, newest first (a view)
         self._rev_of: Array | None = None  # the history array it is a view of
         self._ia = np.zeros(self.lag_mid, dtype=np.int64)
         self._ib = np.zeros(self.lag_mid, dtype=np.int64)
@@ -281,9 +281,8 @@ class GridFeatures:
         """The feature row of the grid sample the comb has just completed, into :attr:`x`.
 
         Elementwise work in Python floats, the sums over the sway windows numpy's reductions (the
-        operations ``a.mean()`` and ``a.std()`` make, as :func:`mean_of` and :func:`std_of`; two
-        windows a call, each row reduced along itself) on preallocated windows (issue #13): the
-        same numbers as the numpy expressions.
+        operations ``a.mean()`` and ``a.std()`` make; two windows a call, each row reduced along
+        itself) on preallocated windows (issue #13): the same numbers as the numpy expressions.
         """
         comb = self.comb
         self.t_s = t_s
@@ -356,7 +355,6 @@ class GridFeatures:
         if self._rev_of is not hist:  # the comb's reset makes a new history array
             self._rev, self._rev_of = hist[::-1, 1], hist
         rev = self._rev
-        assert rev is not None
         now, then = self._now, self._then
         top, n = m - 1, now.shape[0]
         if top - (n - 1) - p >= 0:  # both windows inside the history: plain runs, newest first
@@ -393,21 +391,6 @@ class GridFeatures:
         def_h, def_m = s_dh / nh, s_dm / n
         ratio = math.log((math.sqrt(v_now / n) + Z_FLOOR_MPS) / (math.sqrt(v_then / n) + Z_FLOOR_MPS))
         return e_h, e_m, def_h, def_m, ratio
-
-
-def mean_of(a: Array) -> float:
-    """``float(a.mean())`` of a 1-D float array: numpy's own sum (``add.reduce``, pairwise) over the
-    count, the two operations ``ndarray.mean`` makes, without its wrapper (issue #13)."""
-    return float(np.add.reduce(a)) / a.shape[0]
-
-
-def std_of(a: Array, work: Array) -> float:
-    """``float(a.std())`` of a 1-D float array, through a buffer ``work`` of its length: the operations
-    ``ndarray.std`` makes (numpy's ``_var``: the mean, the squared deviations, their sum over the
-    count, the square root), without its wrapper and allocation (issue #13)."""
-    np.subtract(a, mean_of(a), out=work)
-    np.multiply(work, work, out=work)
-    return math.sqrt(mean_of(work))
 
 
 class SplitWalk:
