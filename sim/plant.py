@@ -17,10 +17,8 @@ from walker_qp.kinematics import (
     Kinematics,
     caster_rate,
     left_inverse_rows,
-    rigid_form,
     wheel_rows,
-    wheel_rows_cs,
-    wheel_rows_rigid,
+    wheel_rows_builder,
 )
 
 Array = NDArray[np.float64]
@@ -79,7 +77,7 @@ class WalkerPlant:
     def __init__(self, kin: Kinematics, plant: PlantConfig, dt_s: float, alphas0_rad: Array | None = None) -> None:
         self.kin = kin
         # T's rows as the controller's CasterFrame makes them (the same bits as wheel_rows_cs, fewer products)
-        self._rows_of = wheel_rows_rigid if rigid_form(kin.jw_inv_rows, kin.platform_rows) else wheel_rows_cs
+        self._rows_of = wheel_rows_builder(kin.jw_inv_rows, kin.platform_rows)
         self.plant_cfg = plant
         self.retime(dt_s)
         self.reset(alphas0_rad)

@@ -190,6 +190,12 @@ def rigid_form(jw_inv: tuple[float, ...], platform: tuple[float, ...]) -> bool:
     )
 
 
+def wheel_rows_builder(jw_inv: tuple[float, ...], platform: tuple[float, ...]) -> Callable[..., tuple[float, ...]]:
+    """The builder of ``T``'s rows from the casters' cos and sin for these matrices: :func:`wheel_rows_rigid`
+    where :func:`rigid_form` holds, else :func:`wheel_rows_cs` (the same bits either way)."""
+    return wheel_rows_rigid if rigid_form(jw_inv, platform) else wheel_rows_cs
+
+
 def left_inverse_rows(t: tuple[float, ...]) -> tuple[float, ...]:
     """The 12 entries of ``(T' T)^{-1} T'`` (row-major, 3 x 4): the least-squares forward map.
 
@@ -273,7 +279,7 @@ class CasterFrame:
     def __init__(self, kin: Kinematics) -> None:
         self.kin = kin
         self._jw_inv, self._platform = kin.jw_inv_rows, kin.platform_rows
-        self._rows_of = wheel_rows_rigid if rigid_form(self._jw_inv, self._platform) else wheel_rows_cs
+        self._rows_of = wheel_rows_builder(self._jw_inv, self._platform)
         self.t = np.zeros((4, 3))  # C-contiguous: written by PACK12
         self.alphas_rad = (math.nan, math.nan)
         #: ``cos``, ``sin`` of ``alpha_1``, then of ``alpha_2`` (the odometry's next interval starts here)
